@@ -1,0 +1,1 @@
+"""One module per ``mocha`` subcommand (see ``mocha_mvs.cli``)."""

@@ -1,0 +1,140 @@
+"""PLY point clouds (and triangle meshes, for the DTU evaluator's surface mode) through plyfile.
+
+Written clouds are binary little endian with ``x y z`` float32, optional ``nx ny nz`` float32,
+``red green blue`` uint8 and ``confidence`` float32: the layout MeshLab, Open3D and CloudCompare
+open, and the one the official DTU reader takes. Reading and writing go through numpy structured
+arrays, never a per-point Python loop.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+import plyfile
+
+from mocha_mvs.errors import MochaFormatError, MochaInputError
+from mocha_mvs.io.atomic import atomic_open
+
+__all__ = ["PointCloud", "read_ply", "write_ply"]
+
+
+@dataclass
+class PointCloud:
+    """A point cloud, optionally with per-point attributes and triangles.
+
+    Attributes:
+        xyz: N x 3 float32 (float64 if the file stored doubles) positions.
+        rgb: N x 3 uint8 colours, or None.
+        normals: N x 3 float32, or None.
+        confidence: N float32, or None.
+        faces: F x 3 int64 vertex indices of triangles (meshes only), or None.
+    """
+
+    xyz: np.ndarray
+    rgb: np.ndarray | None = None
+    normals: np.ndarray | None = None
+    confidence: np.ndarray | None = None
+    faces: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return int(self.xyz.shape[0])
+
+
+def _stack(vertex: np.ndarray, names: tuple[str, ...], dtype=None) -> np.ndarray | None:
+    if not all(n in vertex.dtype.names for n in names):
+        return None
+    out = np.stack([vertex[n] for n in names], axis=1)
+    return out if dtype is None else out.astype(dtype)
+
+
+def read_ply(path: str | os.PathLike) -> PointCloud:
+    """Read a PLY file (binary or ASCII) into a :class:`PointCloud`.
+
+    Raises:
+        MochaInputError: the file does not exist.
+        MochaFormatError: not a PLY, no ``vertex`` element, no ``x y z`` properties, or truncated.
+    """
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise MochaInputError(f"{path}: PLY file not found")
+    try:
+        ply = plyfile.PlyData.read(path)
+    except (plyfile.PlyParseError, plyfile.PlyHeaderParseError, ValueError, EOFError, UnicodeDecodeError) as e:
+        raise MochaFormatError(path, f"not a readable PLY file ({type(e).__name__}: {e})") from None
+    names = [el.name for el in ply.elements]
+    if "vertex" not in names:
+        raise MochaFormatError(path, f"expected a 'vertex' element, found elements {names}")
+    vertex = ply["vertex"].data
+    xyz = _stack(vertex, ("x", "y", "z"))
+    if xyz is None:
+        raise MochaFormatError(path, f"expected vertex properties x y z, found {list(vertex.dtype.names)}")
+    if xyz.dtype not in (np.float32, np.float64):
+        xyz = xyz.astype(np.float32)
+    rgb = _stack(vertex, ("red", "green", "blue"))
+    if rgb is None:
+        rgb = _stack(vertex, ("r", "g", "b"))
+    if rgb is not None and rgb.dtype != np.uint8:
+        rgb = np.clip(rgb, 0, 255).astype(np.uint8)
+    normals = _stack(vertex, ("nx", "ny", "nz"), np.float32)
+    confidence = vertex["confidence"].astype(np.float32) if "confidence" in vertex.dtype.names else None
+    faces = None
+    if "face" in names and len(ply["face"].data) > 0:
+        face = ply["face"].data
+        key = "vertex_indices" if "vertex_indices" in face.dtype.names else face.dtype.names[0]
+        lists = face[key]
+        lengths = np.fromiter((len(x) for x in lists), dtype=np.int64, count=len(lists))
+        if not np.all(lengths == 3):
+            raise MochaFormatError(path, "only triangle faces are supported")
+        faces = np.stack(lists).astype(np.int64)
+        if faces.size and (faces.min() < 0 or faces.max() >= len(xyz)):
+            raise MochaFormatError(path, "a face refers to a vertex index out of range")
+    return PointCloud(xyz=np.ascontiguousarray(xyz), rgb=rgb, normals=normals, confidence=confidence, faces=faces)
+
+
+def write_ply(path: str | os.PathLike, xyz: np.ndarray, rgb: np.ndarray | None = None,
+              normals: np.ndarray | None = None, confidence: np.ndarray | None = None) -> None:
+    """Write a binary little-endian point-cloud PLY atomically.
+
+    Args:
+        path: output file.
+        xyz: N x 3 positions (stored as float32).
+        rgb: N x 3 colours; float input is taken as [0, 1], integer input as [0, 255].
+        normals: N x 3 normals (float32).
+        confidence: N per-point confidence (float32).
+    """
+    xyz = np.asarray(xyz)
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise MochaInputError(f"{os.fspath(path)}: xyz must be N x 3, got shape {xyz.shape}")
+    n = xyz.shape[0]
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    if normals is not None:
+        fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
+    if rgb is not None:
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    if confidence is not None:
+        fields += [("confidence", "<f4")]
+    vertex = np.empty(n, dtype=fields)
+    vertex["x"], vertex["y"], vertex["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    if normals is not None:
+        normals = np.asarray(normals)
+        if normals.shape != (n, 3):
+            raise MochaInputError(f"{os.fspath(path)}: normals must be {n} x 3, got {normals.shape}")
+        vertex["nx"], vertex["ny"], vertex["nz"] = normals[:, 0], normals[:, 1], normals[:, 2]
+    if rgb is not None:
+        rgb = np.asarray(rgb)
+        if rgb.shape != (n, 3):
+            raise MochaInputError(f"{os.fspath(path)}: rgb must be {n} x 3, got {rgb.shape}")
+        if np.issubdtype(rgb.dtype, np.floating):
+            rgb = np.round(np.clip(rgb, 0.0, 1.0) * 255.0)
+        rgb = np.clip(rgb, 0, 255).astype(np.uint8)
+        vertex["red"], vertex["green"], vertex["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+    if confidence is not None:
+        confidence = np.asarray(confidence).reshape(-1)
+        if confidence.shape != (n,):
+            raise MochaInputError(f"{os.fspath(path)}: confidence must have {n} values, got {confidence.shape}")
+        vertex["confidence"] = confidence
+    element = plyfile.PlyElement.describe(vertex, "vertex")
+    with atomic_open(path, "wb") as f:
+        plyfile.PlyData([element], text=False, byte_order="<").write(f)
