@@ -43,16 +43,25 @@ def run(args: argparse.Namespace) -> int:
         lo = min(r[0] for r in depth_ranges)
         hi = max(r[1] for r in depth_ranges)
         print(f"depth range {lo:.3f} .. {hi:.3f} (over all views)")
+    # A pose in the wrong unit or convention usually makes neighbouring optical axes meet behind a camera
+    # or far outside the depth range. (Not every mix-up: DTU's rig is nearly symmetric under a
+    # camera-to-world swap; only image evidence such as masks exposes that one, see tests/test_real_dtu.py.)
     bad = []
     for ref, srcs in zip(scan.pairs.refs, scan.pairs.sources, strict=True):
         if not srcs:
             continue
-        rc = principal_ray_check(scan.camera(ref).cam_T_world, scan.camera(srcs[0]).cam_T_world)
-        if not (rc.depth_ref > 0 and rc.depth_src > 0):
+        cam = scan.camera(ref)
+        rc = principal_ray_check(cam.cam_T_world, scan.camera(srcs[0]).cam_T_world)
+        ok = rc.depth_ref > 0 and rc.depth_src > 0
+        if ok and cam.depth_line.value != "none" and rc.angle_deg > 2.0:
+            lo, hi = cam.depth_range()
+            ok = 0.5 * lo <= rc.depth_ref <= 2.0 * hi
+        if not ok:
             bad.append(ref)
     if bad:
         raise MochaInputError(
-            f"{scan.root}: the optical axes of views {bad[:10]} and their best source view meet behind a camera; "
-            "are the extrinsics camera-to-world instead of world-to-camera?")
-    print("rig         the optical axes of every reference view and its best source meet in front of both cameras")
+            f"{scan.root}: the optical axes of views {bad[:10]} and their best source view do not meet in front of "
+            "both cameras within the depth range: check the extrinsics' convention (world-to-camera) and unit")
+    print("rig         the optical axes of every reference view and its best source meet in front of both cameras, "
+          "within the depth range")
     return 0
