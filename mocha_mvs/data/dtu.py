@@ -1,0 +1,238 @@
+"""DTU datasets: the MVSNet training layout and the MVSNet test layout, one item schema for both.
+
+Training layout (``DTUTrainLayout``; defaults are MVSNet's ``dtu_training`` folder)::
+
+    Cameras/pair.txt
+    Cameras/train/{view:08d}_cam.txt                       K for 160x128 (x4 for the 640x512 images)
+    Rectified/scan{N}_train/rect_{view+1:03d}_{light}_r5000.png
+    Depths/scan{N}_train/depth_map_{view:04d}.pfm          GT depth, 0 = invalid
+    Depths/scan{N}_train/depth_visual_{view:04d}.png       mask, valid where value > 10
+
+With ``depth_dir="Depths_raw/scan{scan}"`` the 1600x1200 maps go through IGEV-MVS's nearest resize to
+800x600 and 640x512 crop. Test layout: ``scan{N}/images/``, ``scan{N}/cams/``, ``scan{N}/pair.txt``
+(``mocha_mvs.io.scan``).
+
+Items follow ``mocha_mvs.data.schema`` and are deterministic per (seed, epoch, index): the random
+source views, scene scale and colour jitter of training come from a generator seeded with exactly
+those three numbers, so a resumed run sees the same data.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from mocha_mvs.data.schema import validate_item
+from mocha_mvs.data.transforms import color_jitter, igev_depth_resize_crop, resize_with_K, to_float
+from mocha_mvs.errors import MochaInputError
+from mocha_mvs.io.cams import CamFile, read_cam
+from mocha_mvs.io.images import read_image, read_mask
+from mocha_mvs.io.pairs import read_pair
+from mocha_mvs.io.pfm import read_pfm
+from mocha_mvs.io.scan import ScanLayout, check_image_matches_K, find_scan
+
+__all__ = ["DTUTrainLayout", "DTUTrainDataset", "MVSTestDataset"]
+
+
+@dataclass(frozen=True)
+class DTUTrainLayout:
+    """Where the files of a DTU training root are; ``{scan}`` is the scan number, ``{view}`` 0-based.
+
+    Attributes:
+        pair_file: the pair file shared by all scans.
+        cam_dir: camera folder (may contain ``{scan}``, as IterMVS/IGEV's ``Cameras_1/scan{scan}_train``).
+        intrinsics_scale: K in ``cam_dir`` times this gives K of the images (4 for MVSNet's 160x128 cams
+            and 640x512 images; the files were made by plain multiplication, so it is applied plainly).
+        image_file, depth_file, mask_file: path patterns under the root.
+        depth_transform: ``"none"`` (depth at the image size) or ``"igev"`` (1600x1200 -> 640x512).
+        mask_threshold: mask pixels with value > this are valid (IGEV-MVS: 10).
+        num_depths, interval_scale: how a ``DEPTH_MIN DEPTH_INTERVAL`` cam line becomes a range.
+    """
+
+    pair_file: str = "Cameras/pair.txt"
+    cam_dir: str = "Cameras/train"
+    intrinsics_scale: float = 4.0
+    image_file: str = "Rectified/scan{scan}_train/rect_{view1:03d}_{light}_r5000.png"
+    depth_file: str = "Depths/scan{scan}_train/depth_map_{view:04d}.pfm"
+    mask_file: str = "Depths/scan{scan}_train/depth_visual_{view:04d}.png"
+    depth_transform: str = "none"
+    mask_threshold: int = 10
+    num_depths: int = 192
+    interval_scale: float = 1.06
+
+
+class DTUTrainDataset(torch.utils.data.Dataset):
+    """DTU training/validation samples: every (scan, light, reference view).
+
+    Args:
+        root: the training root.
+        scans: scan numbers (e.g. ``mocha_mvs.data.splits.DTU_TRAIN``).
+        num_views: reference + sources (IGEV-MVS: 5).
+        lights: light indices (0..6 in training; IGEV-MVS validates on light 3 as well as all).
+        robust: training augmentation of IGEV-MVS: sources drawn from the top 10, scene scale
+            U(0.8, 1.25), colour jitter. Off: the first sources, scale 1, no jitter.
+        seed: base seed of the per-item generator.
+        layout: file locations (defaults: MVSNet ``dtu_training``).
+    """
+
+    def __init__(self, root: str | os.PathLike, scans, num_views: int = 5, lights=tuple(range(7)),
+                 robust: bool = True, seed: int = 0, layout: DTUTrainLayout | None = None, top_k: int = 10):
+        self.root = os.fspath(root)
+        self.layout = layout or DTUTrainLayout()
+        self.num_views = num_views
+        self.robust = robust
+        self.seed = seed
+        self.top_k = top_k
+        self.epoch = 0
+        self.scans = [int(s) for s in scans]
+        self.lights = list(lights)
+        if not os.path.isdir(self.root):
+            raise MochaInputError(f"{self.root}: DTU training root not found")
+        pair_path = os.path.join(self.root, self.layout.pair_file)
+        self.pairs = read_pair(pair_path)
+        self.metas: list[tuple[int, int, int, list[int]]] = []
+        for scan in self.scans:
+            missing = [p for p in (self._path(self.layout.image_file, scan, self.pairs.refs[0], self.lights[0]),
+                                   self._path(self.layout.depth_file, scan, self.pairs.refs[0], 0))
+                       if not os.path.isfile(p)]
+            if missing:
+                raise MochaInputError(f"scan {scan} is in the scan list but {missing[0]} does not exist")
+            for light in self.lights:
+                for ref, srcs in zip(self.pairs.refs, self.pairs.sources, strict=True):
+                    if len(srcs) < num_views - 1:
+                        raise MochaInputError(f"{pair_path}: view {ref} has {len(srcs)} sources, "
+                                              f"{num_views - 1} needed")
+                    self.metas.append((scan, light, ref, srcs))
+        self._cams: dict[str, CamFile] = {}
+
+    def set_epoch(self, epoch: int) -> None:
+        """Change the augmentation stream (call once per epoch; items stay deterministic per epoch)."""
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return len(self.metas)
+
+    def _path(self, pattern: str, scan: int, view: int, light: int = 0) -> str:
+        return os.path.join(self.root, pattern.format(scan=scan, view=view, view1=view + 1, light=light))
+
+    def _camera(self, scan: int, view: int) -> CamFile:
+        path = self._camera_path(scan, view)
+        if path not in self._cams:
+            self._cams[path] = read_cam(path)
+        return self._cams[path]
+
+    def __getitem__(self, index: int) -> dict:
+        scan, light, ref, srcs = self.metas[index]
+        rng = np.random.default_rng([self.seed, self.epoch, index])
+        if self.robust:
+            pool = srcs[: self.top_k]
+            chosen = rng.choice(len(pool), size=self.num_views - 1, replace=False)
+            views = [ref] + [pool[i] for i in chosen]
+            scale = float(rng.uniform(0.8, 1.25))
+        else:
+            views = [ref] + srcs[: self.num_views - 1]
+            scale = 1.0
+        images, Ks, poses = [], [], []
+        for v in views:
+            path = self._path(self.layout.image_file, scan, v, light)
+            img = to_float(read_image(path))
+            if self.robust:
+                img = color_jitter(img, rng)
+            cam = self._camera(scan, v)
+            K = cam.K.copy()
+            K[:2] *= self.layout.intrinsics_scale
+            check_image_matches_K(path, self._camera_path(scan, v), K, img.shape[1], img.shape[0])
+            T = cam.cam_T_world.copy()
+            T[:3, 3] *= scale
+            images.append(img.transpose(2, 0, 1))
+            Ks.append(K)
+            poses.append(T)
+        depth = read_pfm(self._path(self.layout.depth_file, scan, ref))
+        mask = read_mask(self._path(self.layout.mask_file, scan, ref), threshold=self.layout.mask_threshold)
+        if self.layout.depth_transform == "igev":
+            depth, mask = igev_depth_resize_crop(depth, mask)
+        h, w = images[0].shape[1:]
+        if depth.shape != (h, w) or mask.shape != (h, w):
+            raise MochaInputError(f"{self._path(self.layout.depth_file, scan, ref)}: depth {depth.shape[::-1]} and "
+                                  f"mask {mask.shape[::-1]} do not match the {w}x{h} images (depth_transform="
+                                  f"{self.layout.depth_transform!r})")
+        depth = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32) * scale
+        mask = mask & (depth > 0)
+        lo, hi = self._camera(scan, ref).depth_range(self.layout.num_depths, self.layout.interval_scale)
+        item = {
+            "images": torch.from_numpy(np.stack(images)),
+            "intrinsics": torch.from_numpy(np.stack(Ks)).float(),
+            "cam_T_world": torch.from_numpy(np.stack(poses)).float(),
+            "depth_min": torch.tensor(lo * scale, dtype=torch.float32),
+            "depth_max": torch.tensor(hi * scale, dtype=torch.float32),
+            "view_ids": torch.tensor(views, dtype=torch.int64),
+            "depth": torch.from_numpy(depth)[None],
+            "mask": torch.from_numpy(mask)[None],
+            "meta": {"scan": scan, "light": light, "ref": ref},
+        }
+        return validate_item(item, where=f"scan{scan} view {ref} light {light}")
+
+    def _camera_path(self, scan: int, view: int) -> str:
+        return os.path.join(self._path(self.layout.cam_dir, scan, view), f"{view:08d}_cam.txt")
+
+
+class MVSTestDataset(torch.utils.data.Dataset):
+    """Inference items of MVSNet-format test scans: each reference view with its best sources.
+
+    Args:
+        scan_dirs: scan folders (``images/``, ``cams/`` or ``cams_1/``, ``pair.txt``).
+        num_views: reference + sources (IGEV-MVS: 5).
+        image_size: (W, H) to resize to, or None to keep the files' size (IGEV-MVS DTU: (1600, 1152)).
+        pixel_center: K rule on resize; IGEV-MVS scales plainly (False), see docs/CONVENTIONS.md.
+        ref_views: restrict to these reference views (default: all in pair.txt).
+        num_depths, interval_scale: how a ``DEPTH_MIN DEPTH_INTERVAL`` cam line becomes a range.
+    """
+
+    def __init__(self, scan_dirs, num_views: int = 5, image_size: tuple[int, int] | None = None,
+                 pixel_center: bool = True, ref_views=None, num_depths: int = 192, interval_scale: float = 1.06):
+        self.scans: list[ScanLayout] = [find_scan(d) for d in scan_dirs]
+        self.num_views = num_views
+        self.image_size = image_size
+        self.pixel_center = pixel_center
+        self.num_depths = num_depths
+        self.interval_scale = interval_scale
+        self.metas: list[tuple[int, int, list[int]]] = []
+        for si, scan in enumerate(self.scans):
+            for ref, srcs in zip(scan.pairs.refs, scan.pairs.sources, strict=True):
+                if ref_views is not None and ref not in ref_views:
+                    continue
+                if len(srcs) < num_views - 1:
+                    raise MochaInputError(f"{scan.root}/pair.txt: view {ref} has {len(srcs)} sources, "
+                                          f"{num_views - 1} needed for --views {num_views}")
+                self.metas.append((si, ref, srcs[: num_views - 1]))
+
+    def __len__(self) -> int:
+        return len(self.metas)
+
+    def __getitem__(self, index: int) -> dict:
+        si, ref, srcs = self.metas[index]
+        scan = self.scans[si]
+        images, Ks, poses = [], [], []
+        for v in [ref, *srcs]:
+            img = to_float(read_image(scan.images[v]))
+            cam = scan.camera(v)
+            K = cam.K
+            if self.image_size is not None:
+                img, K = resize_with_K(img, K, *self.image_size, pixel_center=self.pixel_center)
+            images.append(img.transpose(2, 0, 1))
+            Ks.append(K)
+            poses.append(cam.cam_T_world)
+        lo, hi = scan.camera(ref).depth_range(self.num_depths, self.interval_scale)
+        item = {
+            "images": torch.from_numpy(np.ascontiguousarray(np.stack(images))),
+            "intrinsics": torch.from_numpy(np.stack(Ks)).float(),
+            "cam_T_world": torch.from_numpy(np.stack(poses)).float(),
+            "depth_min": torch.tensor(lo, dtype=torch.float32),
+            "depth_max": torch.tensor(hi, dtype=torch.float32),
+            "view_ids": torch.tensor([ref, *srcs], dtype=torch.int64),
+            "meta": {"scan": os.path.basename(os.path.normpath(scan.root)), "ref": ref},
+        }
+        return validate_item(item, where=f"{scan.root} view {ref}")
