@@ -54,7 +54,7 @@ def _convert(value: Any, tp: Any, where: str, path: str):
         if origin is tuple and args and args[-1] is not Ellipsis:
             if len(args) != len(value):
                 raise MochaFormatError(path, f"{where}: expected {len(args)} items, got {len(value)}")
-            items = [_convert(v, a, f"{where}[{i}]", path) for i, (v, a) in enumerate(zip(args, value))]
+            items = [_convert(v, a, f"{where}[{i}]", path) for i, (v, a) in enumerate(zip(value, args))]
         else:
             a = args[0] if args else Any
             items = [_convert(v, a, f"{where}[{i}]", path) for i, v in enumerate(value)]

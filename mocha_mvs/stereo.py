@@ -129,6 +129,12 @@ class MochaStereo(nn.Module):
         super().__init__()
         self.config = config
         cfg = config
+        if cfg.max_disp % 32:
+            raise MochaInputError(f"max_disp must be a multiple of 32 (the hourglass halves D/4 three times), "
+                                  f"got {cfg.max_disp}")
+        if cfg.match_channels % cfg.gwc_groups:
+            raise MochaInputError(f"match_channels {cfg.match_channels} is not divisible by "
+                                  f"gwc_groups {cfg.gwc_groups}")
         self.feature = Feature(cfg.backbone, cfg.backbone_channels, cfg.freeze_backbone)
         c4, c8, c16, c32 = self.feature.channels
         cat4 = c4 + cfg.stem4_channels
