@@ -1,0 +1,120 @@
+"""``mocha fuse``: fuse the depth maps of one or more scans into binary PLY point clouds."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import sys
+import time
+
+HELP = "fuse depth maps (depth_est/, confidence/) of MVSNet-format scans into point clouds (PLY)"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scan-dir", required=True,
+                   help="scan folder (images/, cams/, pair.txt); with --scans, the folder holding scanN/ folders")
+    p.add_argument("--depth-dir", required=True,
+                   help="folder with depth_est/{view:08d}.pfm and optional confidence/; with --scans, the folder "
+                   "holding scanN/ depth folders")
+    out = p.add_mutually_exclusive_group(required=True)
+    out.add_argument("--out", help="output PLY file (one scan)")
+    out.add_argument("--out-dir", help="output folder; files are named {method}{scan:03d}_l3.ply (official DTU naming)")
+    p.add_argument("--scans", type=int, nargs="+", default=None, help="scan numbers to fuse (needs --out-dir)")
+    p.add_argument("--scan-id", type=int, default=None,
+                   help="scan number for the official name of a single scan (default: from a scanN folder name)")
+    p.add_argument("--method", default="mocha", help="method name in official file names (default: mocha)")
+    p.add_argument("--mode", default="dynamic", choices=["normal", "dynamic", "igev"],
+                   help="normal: 1 px / 0.01 / >= 3 views; dynamic (default): levels 2..10 at i/4 px, i/1300; "
+                   "igev: IGEV-MVS's per-scan bisection of the dynamic thresholds (for comparability only)")
+    p.add_argument("--device", default="cpu", help="torch device: cpu or cuda (default: cpu)")
+    p.add_argument("--pair", default=None, help="pair file (default: SCAN/pair.txt)")
+    p.add_argument("--cam-dir", default=None, help="camera folder name (default: cams, else cams_1)")
+    p.add_argument("--num-src", type=int, default=None, help="use at most this many ranked sources (default: all)")
+    p.add_argument("--conf-thresh", type=float, default=0.3,
+                   help="keep pixels with confidence > this (default 0.3, IterMVS/IGEV-MVS's photo_thres; "
+                   "not used in igev mode)")
+    p.add_argument("--no-confidence", action="store_true", help="ignore confidence/ maps")
+    p.add_argument("--pixel-thresh", type=float, default=1.0, help="normal mode: reprojection error, px (1)")
+    p.add_argument("--rel-thresh", type=float, default=0.01, help="normal mode: relative depth error (0.01)")
+    p.add_argument("--min-views", type=int, default=3, help="normal mode: consistent sources needed (3)")
+    p.add_argument("--dynamic-t", type=float, default=0.0, help="dynamic mode: t of i/(4*10^t), i/(1300*10^t) (0)")
+    p.add_argument("--rescale-cams", default="no", choices=["no", "pixel-center", "mvsnet"],
+                   help="depth maps of another size than the images: scale K (pixel-centre rule or MVSNet's "
+                   "K[:2] *= s) and resize the images; default: refuse")
+    p.add_argument("--voxel", type=float, default=None, help="Open3D voxel downsampling, voxel edge in mm")
+    p.add_argument("--sor", type=int, default=None, metavar="K",
+                   help="Open3D statistical outlier removal with K neighbours")
+    p.add_argument("--sor-std", type=float, default=2.0, help="std ratio of --sor (default 2.0)")
+    p.add_argument("--normals", action="store_true", help="estimate normals with Open3D and write them")
+    p.add_argument("--overwrite", action="store_true", help="re-fuse scans whose output exists")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    p.add_argument("--float64", action="store_true", help="run the checks in float64 (slower)")
+    p.add_argument("--quiet", action="store_true", help="print only warnings and the summary")
+
+
+def _jobs(args) -> list[tuple[str, str, str, str]]:
+    """(label, scan folder, depth folder, output path) per scan."""
+    from mocha_mvs.errors import MochaInputError
+    from mocha_mvs.fusion.fuse import official_name
+
+    if args.scans:
+        if not args.out_dir:
+            raise MochaInputError("--scans writes one file per scan: give --out-dir, not --out")
+        return [(f"scan{n}", os.path.join(args.scan_dir, f"scan{n}"), os.path.join(args.depth_dir, f"scan{n}"),
+                 os.path.join(args.out_dir, official_name(args.method, n))) for n in args.scans]
+    if args.out:
+        return [(os.path.basename(os.path.normpath(args.scan_dir)), args.scan_dir, args.depth_dir, args.out)]
+    scan_id = args.scan_id
+    if scan_id is None:
+        m = re.fullmatch(r"scan(\d+)", os.path.basename(os.path.normpath(args.scan_dir)))
+        if not m:
+            raise MochaInputError(f"{args.scan_dir}: cannot tell the scan number from the folder name; "
+                                  "pass --scan-id N (or --out FILE)")
+        scan_id = int(m.group(1))
+    return [(f"scan{scan_id}", args.scan_dir, args.depth_dir,
+             os.path.join(args.out_dir, official_name(args.method, scan_id)))]
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+    import torch
+
+    from mocha_mvs.fusion.config import FusionConfig
+    from mocha_mvs.fusion.fuse import fuse_scan
+    from mocha_mvs.fusion.inputs import open_inputs
+    from mocha_mvs.io.ply import write_ply
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    config = FusionConfig(mode=args.mode, pixel_thresh=args.pixel_thresh, rel_thresh=args.rel_thresh,
+                          min_views=args.min_views, dynamic_t=args.dynamic_t,
+                          conf_thresh=None if args.no_confidence else args.conf_thresh, num_src=args.num_src)
+
+    def log(msg: str) -> None:
+        if msg.startswith("warning") or not args.quiet:
+            print(msg, file=sys.stderr if msg.startswith("warning") else sys.stdout)
+
+    for label, scan_dir, depth_dir, out in _jobs(args):
+        if os.path.exists(out) and not args.overwrite:
+            print(f"{label}: {out} exists, skipped (pass --overwrite to fuse again)")
+            continue
+        start = time.perf_counter()
+        inputs = open_inputs(scan_dir, depth_dir, cam_dir=args.cam_dir, pair_path=args.pair, num_src=args.num_src,
+                             confidence="ignore" if args.no_confidence else "auto", rescale=args.rescale_cams)
+        if not inputs.use_confidence and config.uses_confidence and not args.no_confidence:
+            log(f"{label}: no confidence/ folder in {depth_dir}: fusing without confidence filtering")
+        result = fuse_scan(inputs, config, device=args.device, dtype=torch.float64 if args.float64 else torch.float32,
+                           log=log)
+        xyz, rgb, normals = result.xyz, result.rgb, None
+        if args.voxel or args.sor or args.normals:
+            from mocha_mvs.fusion.postprocess import postprocess
+
+            centres = np.array([inputs.layout.camera(v).center_world for v in inputs.views])
+            xyz, rgb, normals = postprocess(xyz, rgb, voxel=args.voxel, outlier_neighbors=args.sor,
+                                            outlier_std=args.sor_std, normals=args.normals, camera_centres=centres)
+        write_ply(out, xyz, rgb=rgb, normals=normals)
+        t = "" if result.t is None else f", t = {result.t:.4g}"
+        print(f"{label}: {len(xyz)} points from {len(result.stats)} reference views (mode {config.mode}{t}) "
+              f"in {time.perf_counter() - start:.1f} s -> {out}")
+    return 0

@@ -1,0 +1,246 @@
+"""Fuse the depth maps of one scan into a coloured point cloud.
+
+For every reference view (in pair.txt order): confidence filter, geometric consistency against its
+ranked sources (``consistency.py``), the mode's pass rule (``config.py``), depth averaging over the
+sources consistent at the loosest level, back-projection to world coordinates and colours from the
+reference image. Views stream through: one reference's pixels are processed in chunks of
+``chunk`` pixels against all its sources, and depth maps sit in a byte-bounded cache.
+
+``igev`` mode first stores, per pixel, the strictness at which it stops passing
+(:func:`consistency.dynamic_strictness`), bisects t on those numbers exactly as IGEV-MVS does on its
+ten full re-runs, then runs the dynamic check once more at the chosen t.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from mocha_core.geometry import transform_points
+from mocha_mvs.errors import MochaInputError
+from mocha_mvs.fusion.config import DYNAMIC_LEVELS, DYNAMIC_PIXEL_BASE, DYNAMIC_REL_BASE, FusionConfig, levels_for
+from mocha_mvs.fusion.consistency import (
+    consistency_errors,
+    dynamic_pass,
+    dynamic_strictness,
+    level_pass,
+    ref_pixels,
+    source_batch,
+)
+from mocha_mvs.fusion.inputs import FusionInputs
+from mocha_mvs.io.ply import write_ply
+
+__all__ = ["FusionResult", "ViewStats", "fuse_scan", "write_cloud", "official_name", "DEFAULT_CHUNK"]
+
+# Reference pixels per chunk: 64k x 10 sources keeps each S x N intermediate at 2.6 MB (float32), in
+# cache on the 2-core CI machine; larger chunks were 4x slower there, smaller ones no faster.
+DEFAULT_CHUNK = 1 << 16
+
+
+@dataclass
+class ViewStats:
+    """What happened to one reference view: pixels with depth, after confidence, fused points."""
+
+    view: int
+    valid: int
+    after_confidence: int
+    points: int
+    sources: int
+
+
+@dataclass
+class FusionResult:
+    """A fused cloud.
+
+    Attributes:
+        xyz: N x 3 float32 world points (mm for DTU).
+        rgb: N x 3 uint8 colours from the reference images.
+        view: N int32 reference view of each point.
+        pixel: N int32 flat pixel index (``y * W + x``) of each point in its reference view.
+        stats: one :class:`ViewStats` per reference view.
+        t: the t of the dynamic levels used (None in ``normal`` mode).
+    """
+
+    xyz: np.ndarray
+    rgb: np.ndarray
+    view: np.ndarray
+    pixel: np.ndarray
+    stats: list[ViewStats] = field(default_factory=list)
+    t: float | None = None
+
+    def __len__(self) -> int:
+        return int(self.xyz.shape[0])
+
+
+def official_name(method: str, scan: int) -> str:
+    """The DTU evaluation's file name, ``{method}{scan:03d}_l3.ply``."""
+    return f"{method}{scan:03d}_l3.ply"
+
+
+class _Views:
+    """Tensors of the inputs on the working device, built on demand."""
+
+    def __init__(self, inputs: FusionInputs, device: torch.device, dtype: torch.dtype):
+        self.inputs, self.device, self.dtype = inputs, device, dtype
+
+    def depth(self, view: int) -> torch.Tensor:
+        return torch.from_numpy(self.inputs.depth(view)).to(self.device, self.dtype)
+
+    def camera(self, view: int) -> tuple[torch.Tensor, torch.Tensor]:
+        K, cam_T_world = self.inputs.camera(view)
+        return torch.from_numpy(np.asarray(K, dtype=np.float64)), torch.from_numpy(cam_T_world)
+
+    def sources(self, ref: int, srcs: list[int]):
+        K_ref, ref_T_world = self.camera(ref)
+        cams = [self.camera(s) for s in srcs]
+        depth = torch.stack([self.depth(s) for s in srcs])[:, None]  # S x 1 x H x W
+        return source_batch(K_ref, ref_T_world, depth, torch.stack([c[0] for c in cams]),
+                            torch.stack([c[1] for c in cams]), dtype=self.dtype)
+
+
+def _keep_mask(inputs: FusionInputs, config: FusionConfig, view: int, device) -> torch.Tensor | None:
+    if not (config.uses_confidence and inputs.use_confidence):
+        return None
+    conf = inputs.confidence(view)
+    return torch.from_numpy(conf).to(device) > config.conf_thresh
+
+
+def _check_view(views: _Views, ref: int, srcs: list[int], check, chunk: int, keep) -> tuple:
+    """Run ``check(errors) -> (passed, depth_sum, count)`` over one reference view in chunks.
+
+    Returns:
+        (index, depth_avg, n_valid, n_checked): flat indices of the passing pixels and their
+        averaged depths, the number of pixels with depth and the number checked.
+    """
+    depth = views.depth(ref)
+    n_valid = int((depth > 0).sum())
+    ref_px = ref_pixels(depth, keep)
+    if not srcs or len(ref_px) == 0:
+        empty = torch.zeros(0, dtype=torch.long, device=depth.device)
+        return empty, depth.new_zeros(0), n_valid, len(ref_px)
+    src = views.sources(ref, srcs)
+    index, depth_avg = [], []
+    for start in range(0, len(ref_px), chunk):
+        part = ref_px.chunk(start, start + chunk)
+        passed, depth_sum, count = check(consistency_errors(part, src))
+        index.append(part.index[passed])
+        depth_avg.append((part.depth[passed] + depth_sum[passed]) / (1 + count[passed]).to(depth_sum.dtype))
+    return torch.cat(index), torch.cat(depth_avg), n_valid, len(ref_px)
+
+
+def _igev_t(views: _Views, inputs: FusionInputs, config: FusionConfig, chunk: int,
+            log: Callable[[str], None]) -> float:
+    """IGEV-MVS's per-scan bisection of t: keep the strictest t with mean passing fraction >= target."""
+    strictness = []  # per reference view: q of its checked pixels, and its pixel count
+    for ref, srcs in inputs.pairs:
+        depth = views.depth(ref)
+        ref_px = ref_pixels(depth)
+        q = []
+        if srcs and len(ref_px):
+            src = views.sources(ref, srcs)
+            for start in range(0, len(ref_px), chunk):
+                q.append(dynamic_strictness(consistency_errors(ref_px.chunk(start, start + chunk), src)))
+        q = torch.cat(q) if q else depth.new_zeros(0)
+        strictness.append((q, depth.numel()))
+    lo, hi = config.igev_range
+    t = (lo + hi) / 2
+    for _ in range(config.igev_steps):
+        t = (lo + hi) / 2
+        bound = 10.0 ** (-t)
+        fraction = float(np.mean([float((q < bound).sum()) / numel for q, numel in strictness]))
+        if fraction >= config.igev_target:
+            lo = t
+        else:
+            hi = t
+    log(f"igev bisection: t = {t:.4f} (level i: {DYNAMIC_PIXEL_BASE * 10.0 ** t:.4g} * dist < i and "
+        f"{DYNAMIC_REL_BASE * 10.0 ** t:.4g} * rel < i)")
+    return t
+
+
+def fuse_scan(inputs: FusionInputs, config: FusionConfig, *, device: str | torch.device = "cpu",
+              dtype: torch.dtype = torch.float32, chunk: int = DEFAULT_CHUNK,
+              log: Callable[[str], None] | None = None) -> FusionResult:
+    """Fuse every reference view of ``inputs``.
+
+    Args:
+        inputs: from :func:`mocha_mvs.fusion.inputs.open_inputs`.
+        config: mode and thresholds.
+        device: ``cpu`` or ``cuda``.
+        dtype: working dtype of the checks (float32; float64 for the equivalence tests).
+        chunk: reference pixels per batch.
+        log: receives one line per event worth telling the user (warnings included).
+
+    Raises:
+        MochaInputError: bad inputs, or no point survived in any view.
+    """
+    log = log or (lambda msg: None)
+    device = torch.device(device)
+    views = _Views(inputs, device, dtype)
+    t = None
+    if config.mode == "normal":
+        level = levels_for(config)
+
+        def check(errors):
+            return level_pass(errors, level)
+    else:
+        t = _igev_t(views, inputs, config, chunk, log) if config.mode == "igev" else config.dynamic_t
+        scale_px, scale_rel = DYNAMIC_PIXEL_BASE * 10.0**t, DYNAMIC_REL_BASE * 10.0**t
+
+        def check(errors):
+            return dynamic_pass(errors, scale_px, scale_rel, DYNAMIC_LEVELS)
+
+    xyz, rgb, view_ids, pixels, stats = [], [], [], [], []
+    for ref, srcs in inputs.pairs:
+        keep = _keep_mask(inputs, config, ref, device)
+        index, depth_avg, n_valid, n_checked = _check_view(views, ref, srcs, check, chunk, keep)
+        image = inputs.image(ref)
+        stats.append(ViewStats(view=ref, valid=n_valid, after_confidence=n_checked, points=int(index.numel()),
+                               sources=len(srcs)))
+        if not srcs:
+            log(f"warning: view {ref} has no source views in pair.txt; it contributes no points")
+            continue
+        if index.numel() == 0:
+            log(f"warning: view {ref}: no pixel survived fusion ({n_valid} with depth, {n_checked} after the "
+                "confidence filter)")
+            continue
+        K, cam_T_world = views.camera(ref)
+        w = inputs.size[1]
+        pix = torch.stack([index % w, torch.div(index, w, rounding_mode="floor")]).to(torch.float64)  # 2 x M
+        rays = torch.linalg.solve(K, torch.cat([pix, torch.ones_like(pix[:1])]).cpu())  # 3 x M
+        # inv, not invert_pose: see consistency.source_batch (6-decimal rotations).
+        world_T_cam = torch.linalg.inv(cam_T_world)[None]
+        points = transform_points(world_T_cam, (rays * depth_avg.cpu().double())[None])[0]  # 3 x M
+        xyz.append(points.T.to(torch.float32).numpy())
+        flat = index.cpu().numpy()
+        rgb.append(image.reshape(-1, 3)[flat])
+        view_ids.append(np.full(flat.shape, ref, dtype=np.int32))
+        pixels.append(flat.astype(np.int32))
+    if not xyz:
+        raise MochaInputError(f"{inputs.depth_dir}: no point survived fusion in any of the {len(inputs.pairs)} "
+                              f"reference views (mode {config.mode}); check the depth maps, the cameras and "
+                              "the confidence threshold")
+    result = FusionResult(xyz=_concat(xyz, (0, 3), np.float32), rgb=_concat(rgb, (0, 3), np.uint8),
+                          view=_concat(view_ids, (0,), np.int32), pixel=_concat(pixels, (0,), np.int32),
+                          stats=stats, t=t)
+    return result
+
+
+def _concat(parts: list[np.ndarray], empty_shape, dtype) -> np.ndarray:
+    """Concatenate into one preallocated array, freeing each part as it is copied (peak = total + one part)."""
+    total = sum(p.shape[0] for p in parts)
+    out = np.empty((total, *empty_shape[1:]), dtype=dtype)
+    at = 0
+    while parts:
+        part = parts.pop(0)
+        out[at:at + part.shape[0]] = part
+        at += part.shape[0]
+    return out
+
+
+def write_cloud(path: str | os.PathLike, result: FusionResult, normals: np.ndarray | None = None) -> None:
+    """Write the fused cloud as binary PLY (xyz, rgb, optional normals), atomically."""
+    write_ply(path, result.xyz, rgb=result.rgb, normals=normals)
