@@ -18,6 +18,7 @@ __all__ = ["main", "COMMANDS"]
 # Subcommand name -> module in mocha_mvs.commands. The order is the order of `mocha --help`.
 COMMANDS: dict[str, str] = {
     "check": "check",
+    "fuse": "fuse",
 }
 
 
