@@ -19,6 +19,9 @@ __all__ = ["main", "COMMANDS"]
 COMMANDS: dict[str, str] = {
     "check": "check",
     "fuse": "fuse",
+    "stereo": "stereo",
+    "convert": "convert",
+    "eval-dtu": "eval_dtu",
 }
 
 
