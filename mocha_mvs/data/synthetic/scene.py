@@ -1,0 +1,205 @@
+"""Procedural scenes: several objects of varied shape standing on a textured ground plane.
+
+Scene frame: z up, the ground is the plane z = 0 (a 600 x 600 mm square, the "table"), objects stand
+inside a disc of radius 85 mm around the origin and reach up to ~130 mm. The DTU structured-light
+scanner only saw the table near the object, so the ground-truth surface (STL) covers the ground
+only within ``SCAN_HALF_WIDTH_MM`` of the origin (see ``evalgt.py``).
+
+World frame: ``WORLD_T_SCENE`` is a fixed rigid transform chosen so the world frame looks like
+DTU's (cameras near the origin, the object about 650 mm away along +z, a table normal that is not an
+axis), so code that assumes z-up or an axis-aligned ground is caught.
+
+Profiles: ``default`` (4-6 mixed objects, a few shiny or weakly textured) and ``hard`` (adds thin
+rods, a thin ring and a thin plate, and more uniform and shiny surfaces).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import trimesh
+
+from mocha_mvs.data.synthetic.textures import Material, random_material
+from mocha_mvs.errors import MochaInputError
+
+__all__ = ["SceneObject", "Scene", "make_scene", "PROFILES", "WORLD_T_SCENE", "TARGET_SCENE", "GROUND_HALF_MM",
+           "OBJECT_RADIUS_MM", "SCAN_HALF_WIDTH_MM", "MAX_HEIGHT_MM"]
+
+PROFILES = ("default", "hard")
+GROUND_HALF_MM = 300.0
+OBJECT_RADIUS_MM = 85.0
+SCAN_HALF_WIDTH_MM = 130.0
+MAX_HEIGHT_MM = 140.0
+TARGET_SCENE = np.array([0.0, 0.0, 35.0])
+SINK_MM = 0.5  # objects sink slightly into the ground so no hairline gap shows under them
+
+
+def _rotation_xyz(deg_x: float, deg_y: float, deg_z: float) -> np.ndarray:
+    ax, ay, az = np.radians([deg_x, deg_y, deg_z])
+    rx = np.array([[1, 0, 0], [0, np.cos(ax), -np.sin(ax)], [0, np.sin(ax), np.cos(ax)]])
+    ry = np.array([[np.cos(ay), 0, np.sin(ay)], [0, 1, 0], [-np.sin(ay), 0, np.cos(ay)]])
+    rz = np.array([[np.cos(az), -np.sin(az), 0], [np.sin(az), np.cos(az), 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+def _world_T_scene() -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = _rotation_xyz(-145.0, 6.0, 20.0)
+    T[:3, 3] = [-25.0, -15.0, 640.0]
+    return T
+
+
+WORLD_T_SCENE = _world_T_scene()
+
+
+@dataclass
+class SceneObject:
+    """One mesh with its material.
+
+    Attributes:
+        name: shape name (``sphere``, ``box``, ...; ``ground`` for the table).
+        mesh: triangle mesh in the scene frame (mm).
+        material: its appearance.
+        smooth: interpolate vertex normals when shading (curved shapes); flat faces otherwise.
+    """
+
+    name: str
+    mesh: trimesh.Trimesh
+    material: Material
+    smooth: bool
+
+
+@dataclass
+class Scene:
+    """Ground plus objects; ``objects[0]`` is the ground."""
+
+    objects: list[SceneObject]
+    world_T_scene: np.ndarray = field(default_factory=lambda: WORLD_T_SCENE.copy())
+    profile: str = "default"
+
+    @property
+    def scene_T_world(self) -> np.ndarray:
+        return np.linalg.inv(self.world_T_scene)
+
+    def to_world(self, points_scene: np.ndarray) -> np.ndarray:
+        """N x 3 scene-frame points -> world frame."""
+        return points_scene @ self.world_T_scene[:3, :3].T + self.world_T_scene[:3, 3]
+
+    def to_scene(self, points_world: np.ndarray) -> np.ndarray:
+        """N x 3 world points -> scene frame."""
+        T = self.scene_T_world
+        return points_world @ T[:3, :3].T + T[:3, 3]
+
+
+def _ground(rng: np.random.Generator, seed: int) -> SceneObject:
+    h = GROUND_HALF_MM
+    verts = np.array([[-h, -h, 0.0], [h, -h, 0.0], [h, h, 0.0], [-h, h, 0.0]])
+    faces = np.array([[0, 1, 2], [0, 2, 3]])
+    kind = str(rng.choice(["fbm", "marble", "checker", "spots"], p=[0.35, 0.2, 0.2, 0.25]))
+    material = random_material(rng, kind=kind, shiny=False, seed=seed)
+    return SceneObject("ground", trimesh.Trimesh(verts, faces, process=False), material, smooth=False)
+
+
+def _blob(rng: np.random.Generator, radius: float) -> trimesh.Trimesh:
+    m = trimesh.creation.icosphere(subdivisions=4, radius=1.0)
+    d = m.vertices.copy()
+    bump = np.zeros(len(d))
+    for _ in range(5):
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        bump += rng.uniform(0.04, 0.12) * np.sin(rng.uniform(1.5, 4.0) * (d @ axis) + rng.uniform(0, 2 * np.pi))
+    m.vertices = d * (radius * (1.0 + bump))[:, None]
+    return m
+
+
+def _shape(rng: np.random.Generator, name: str) -> tuple[trimesh.Trimesh, bool]:
+    """A mesh centred near the origin (before placement) and whether it is smooth-shaded."""
+    if name == "sphere":
+        return trimesh.creation.icosphere(subdivisions=4, radius=rng.uniform(18, 40)), True
+    if name == "ellipsoid":
+        m = trimesh.creation.icosphere(subdivisions=4, radius=1.0)
+        m.apply_scale(rng.uniform([15, 15, 20], [40, 30, 50]))
+        return m, True
+    if name == "blob":
+        return _blob(rng, rng.uniform(20, 40)), True
+    if name == "box":
+        return trimesh.creation.box(extents=rng.uniform([20, 20, 15], [70, 60, 90])), False
+    if name == "cylinder":
+        return trimesh.creation.cylinder(radius=rng.uniform(10, 30), height=rng.uniform(20, 110), sections=72), False
+    if name == "cone":
+        m = trimesh.creation.cone(radius=rng.uniform(15, 35), height=rng.uniform(30, 100), sections=72)
+        return m, False
+    if name == "capsule":
+        return trimesh.creation.capsule(height=rng.uniform(20, 70), radius=rng.uniform(10, 22), count=[48, 48]), True
+    if name == "torus":
+        major = rng.uniform(20, 35)
+        return trimesh.creation.torus(major_radius=major, minor_radius=rng.uniform(5, 0.45 * major),
+                                      major_sections=96, minor_sections=32), True
+    if name == "rod":
+        return trimesh.creation.cylinder(radius=rng.uniform(0.8, 2.5), height=rng.uniform(60, 120), sections=24), False
+    if name == "ring":
+        return trimesh.creation.torus(major_radius=rng.uniform(25, 40), minor_radius=rng.uniform(1.0, 2.5),
+                                      major_sections=128, minor_sections=12), True
+    if name == "plate":
+        return trimesh.creation.box(extents=[rng.uniform(40, 80), rng.uniform(1.0, 2.5), rng.uniform(40, 80)]), False
+    raise ValueError(f"unknown shape {name!r}")
+
+
+_SOLID = ("sphere", "ellipsoid", "blob", "box", "cylinder", "cone", "capsule", "torus")
+_THIN = ("rod", "ring", "plate")
+
+
+def _random_rotation(rng: np.random.Generator, name: str) -> np.ndarray:
+    yaw = rng.uniform(0, 360)
+    if name in ("torus", "ring"):
+        # Standing up or tilted shows the hole; lying flat hides it.
+        return _rotation_xyz(rng.uniform(60, 90), 0.0, yaw)
+    if name in ("rod", "cone", "cylinder", "capsule", "box", "plate"):
+        return _rotation_xyz(rng.uniform(-25, 25) if name == "rod" else 0.0, 0.0, yaw)
+    return _rotation_xyz(rng.uniform(-40, 40), rng.uniform(-40, 40), yaw)
+
+
+def make_scene(seed: int, profile: str = "default") -> Scene:
+    """A random scene, deterministic for (seed, profile).
+
+    Args:
+        seed: scene seed (the generator passes one per scan).
+        profile: ``default`` or ``hard``.
+    """
+    if profile not in PROFILES:
+        raise MochaInputError(f"unknown --profile {profile!r}: expected one of {', '.join(PROFILES)}")
+    rng = np.random.default_rng([seed, 0x5CE])
+    objects = [_ground(rng, seed * 100)]
+    hard = profile == "hard"
+    n_solid = int(rng.integers(3, 5)) if hard else int(rng.integers(4, 7))
+    names = [str(rng.choice(_SOLID)) for _ in range(n_solid)]
+    if hard:
+        names += ["rod", "rod", str(rng.choice(["ring", "plate"])), "plate"]
+    placed: list[tuple[np.ndarray, float]] = []
+    for k, name in enumerate(names):
+        mesh, smooth = _shape(rng, name)
+        mesh.apply_transform(np.block([[_random_rotation(rng, name), np.zeros((3, 1))], [np.zeros((1, 3)), 1.0]]))
+        if mesh.bounds[1, 2] - mesh.bounds[0, 2] > MAX_HEIGHT_MM:
+            mesh.apply_scale(MAX_HEIGHT_MM / (mesh.bounds[1, 2] - mesh.bounds[0, 2]))
+        xy = mesh.vertices[:, :2] - mesh.vertices[:, :2].mean(axis=0)
+        mesh.apply_translation([-mesh.vertices[:, 0].mean(), -mesh.vertices[:, 1].mean(), 0.0])
+        footprint = float(np.linalg.norm(xy, axis=1).max())
+        if footprint > OBJECT_RADIUS_MM * 0.8:
+            mesh.apply_scale(OBJECT_RADIUS_MM * 0.8 / footprint)
+            footprint = OBJECT_RADIUS_MM * 0.8
+        for _ in range(200):
+            pos = rng.uniform(-OBJECT_RADIUS_MM, OBJECT_RADIUS_MM, size=2)
+            if np.linalg.norm(pos) + footprint > OBJECT_RADIUS_MM:
+                continue
+            if all(np.linalg.norm(pos - p) > footprint + r + 3.0 for p, r in placed):
+                break
+        else:
+            continue  # no free spot: leave the object out
+        placed.append((pos, footprint))
+        mesh.apply_translation([pos[0], pos[1], -mesh.bounds[0, 2] - SINK_MM])
+        shiny = bool(rng.random() < (0.4 if hard else 0.25))
+        kind = "uniform" if (hard and rng.random() < 0.4) else None
+        material = random_material(rng, kind=kind, shiny=shiny, seed=seed * 100 + k + 1)
+        objects.append(SceneObject(name, mesh, material, smooth))
+    return Scene(objects=objects, profile=profile)
