@@ -22,6 +22,7 @@ COMMANDS: dict[str, str] = {
     "stereo": "stereo",
     "convert": "convert",
     "eval-dtu": "eval_dtu",
+    "synth": "synth",
 }
 
 
