@@ -29,6 +29,7 @@ __all__ = [
     "reproject_depth",
     "inverse_depth_hypotheses",
     "plane_sweep_warp",
+    "projection_matrix",
     "warp_by_depth",
     "disparity_to_depth",
     "depth_to_disparity",
@@ -227,8 +228,26 @@ def _normalised_grid(uv: torch.Tensor, height: int, width: int) -> torch.Tensor:
     return torch.stack([x, y], dim=-1)
 
 
+def projection_matrix(K: torch.Tensor, cam_T_world: torch.Tensor) -> torch.Tensor:
+    """MVSNet-style 4 x 4 projection ``[[K @ cam_T_world[:3, :4]], [0, 0, 0, 1]]``.
+
+    Args:
+        K: B x 3 x 3; cam_T_world: B x 4 x 4.
+
+    Returns:
+        B x 4 x 4.
+    """
+    dims: dict[str, int] = {}
+    check_shape(K, ("B", 3, 3), "K", dims)
+    check_shape(cam_T_world, ("B", 4, 4), "cam_T_world", dims)
+    P = torch.zeros_like(cam_T_world)
+    P[:, :3, :4] = K @ cam_T_world[:, :3, :4]
+    P[:, 3, 3] = 1.0
+    return P
+
+
 def plane_sweep_warp(src: torch.Tensor, K_src: torch.Tensor, K_ref: torch.Tensor, src_T_ref: torch.Tensor,
-                     depths: torch.Tensor, return_mask: bool = False):
+                     depths: torch.Tensor, return_mask: bool = False, src_P_ref: torch.Tensor | None = None):
     """Warp source features onto the reference view for D depth hypotheses per pixel.
 
     For each reference pixel p and hypothesis d: X = d K_ref^-1 p, q = K_src (R X + t), sampled
@@ -243,6 +262,11 @@ def plane_sweep_warp(src: torch.Tensor, K_src: torch.Tensor, K_ref: torch.Tensor
         depths: B x D x H x W per-pixel hypotheses, or B x D fronto-parallel planes (then H, W are
             taken from ``src``).
         return_mask: also return the validity mask.
+        src_P_ref: optional B x 4 x 4 ``P_src @ inv(P_ref)`` of :func:`projection_matrix`; when given,
+            the pixel-to-ray rotation and the translation are read from it instead of being composed
+            as ``K_src R K_ref^-1`` and ``K_src t`` (K and src_T_ref are then only checked). Same maths;
+            it reproduces the float32 rounding of IGEV-MVS/MVSNet-family warps, whose released weights
+            and reference fixtures were made with it (the composed form differs by ~1e-6 relative).
 
     Returns:
         warped: B x C x D x H x W; with ``return_mask`` also B x D x H x W bool (in front of the
@@ -260,8 +284,13 @@ def plane_sweep_warp(src: torch.Tensor, K_src: torch.Tensor, K_ref: torch.Tensor
     check_shape(depths, ("B", "D", "H", "W"), "depths", dims)
     _, d, h, w = depths.shape
     # rot maps reference pixels to source rays: K_src R K_ref^-1, so each hypothesis costs one scale.
-    rot = K_src @ src_T_ref[:, :3, :3] @ torch.linalg.inv(K_ref)  # B x 3 x 3
-    trans = K_src @ src_T_ref[:, :3, 3:]  # B x 3 x 1
+    if src_P_ref is not None:
+        check_shape(src_P_ref, ("B", 4, 4), "src_P_ref", dims)
+        rot = src_P_ref[:, :3, :3]
+        trans = src_P_ref[:, :3, 3:]
+    else:
+        rot = K_src @ src_T_ref[:, :3, :3] @ torch.linalg.inv(K_ref)  # B x 3 x 3
+        trans = K_src @ src_T_ref[:, :3, 3:]  # B x 3 x 1
     rays = rot @ pixel_grid(h, w, src.device, src.dtype).expand(b, 3, h * w)  # B x 3 x HW
     pts = rays[:, :, None, :] * depths.reshape(b, 1, d, h * w) + trans[:, :, None, :]  # B x 3 x D x HW
     z = pts[:, 2]  # B x D x HW

@@ -20,6 +20,7 @@ __all__ = ["HEADS", "load_model", "save_model"]
 
 HEADS: dict[str, tuple[str, str, str]] = {
     "mocha_stereo": ("mocha_mvs.stereo", "StereoConfig", "build_stereo"),
+    "mocha_mvs": ("mocha_mvs.mvs", "MVSConfig", "build_mvs"),
 }
 
 

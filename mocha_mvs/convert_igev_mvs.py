@@ -1,0 +1,102 @@
+"""Official IGEV-MVS state dicts (``train_mvs.py``: ``{'model': DataParallel(model).state_dict()}``) ->
+this project's :class:`~mocha_mvs.mvs.MochaMVS` with every motif switch off.
+
+Steps: strip ``module.``; rename every key with the explicit map below (the backbone's timm blocks,
+the descriptor head, the two convex upsamplers); drop the one tensor with no effect (listed, with the
+reason); check that the result has exactly the keys of the model built from the IGEV-MVS config, each
+with the right shape. Anything else (an unknown key, a missing key, a wrong shape) is an error
+naming the key.
+
+The weights cannot tell which timm version built the network (see ``mocha_core/backbones/mobilenetv2.py``):
+the caller states it (``timm_stem_act``) and it is recorded in the converted checkpoint's config.
+"""
+
+from __future__ import annotations
+
+import re
+
+import torch
+
+from mocha_mvs.convert import BACKBONE_STAGE, strip_prefix
+from mocha_mvs.errors import MochaFormatError
+from mocha_mvs.mvs import MochaMVS, MVSConfig
+
+__all__ = ["map_igev_mvs_key", "convert_igev_mvs", "DEAD_KEY_PATTERNS", "igev_mvs_config"]
+
+DEAD_KEY_PATTERNS: tuple[tuple[str, str], ...] = (
+    (r"^cost_agg\.conv1_up\.bn\.", "the hourglass's last deconv has bn=False; its BatchNorm is never applied"),
+)
+
+_RENAMES: tuple[tuple[str, str], ...] = (
+    (r"^feature\.conv_stem\.", "feature.backbone.conv_stem."),
+    (r"^feature\.bn1\.", "feature.backbone.bn1."),
+    (r"^conv\.", "match.conv."),
+    (r"^desc\.", "match.desc."),
+    (r"^spx_2_gru\.", "upsampler.conv2x."),
+    (r"^spx_gru\.", "upsampler.head."),
+    (r"^spx_2\.", "init_upsampler.conv2x."),
+    (r"^spx\.", "init_upsampler.head."),
+)
+
+_BLOCK = re.compile(r"^feature\.block(\d+)\.(\d+)\.(\d+)\.(.*)$")
+
+
+def igev_mvs_config(timm_stem_act: bool = True, iters: int = 32) -> MVSConfig:
+    """The IGEV-MVS-equivalent configuration (``configs/mvs/igev_mvs.yaml``)."""
+    return MVSConfig(timm_stem_act=timm_stem_act, iters=iters,
+                     notes="converted from an official IGEV-MVS checkpoint")
+
+
+def map_igev_mvs_key(name: str) -> str | None:
+    """Our name for an official (de-prefixed) key, or None for a known dead tensor."""
+    for pattern, _ in DEAD_KEY_PATTERNS:
+        if re.match(pattern, name):
+            return None
+    m = _BLOCK.match(name)
+    if m:
+        k, j, i, rest = int(m[1]), int(m[2]), m[3], m[4]
+        if (k, j) not in BACKBONE_STAGE:
+            return f"<unknown backbone block {name}>"
+        return f"feature.backbone.blocks.{BACKBONE_STAGE[(k, j)]}.{i}.{rest}"
+    for pattern, repl in _RENAMES:
+        if re.match(pattern, name):
+            return re.sub(pattern, repl, name, count=1)
+    return name
+
+
+def convert_igev_mvs(state: dict[str, torch.Tensor], source: str = "<state dict>", timm_stem_act: bool = True,
+                     iters: int = 32) -> tuple[MVSConfig, dict[str, torch.Tensor]]:
+    """Convert an official IGEV-MVS state dict.
+
+    Args:
+        state: official tensors (with or without ``module.``).
+        timm_stem_act: the network as built by timm >= 0.6 (True) or 0.5.4 (False).
+        iters: update iterations stored in the config (evaluate_mvs.py's default: 32).
+
+    Returns:
+        ``(config, state_dict)``, validated key by key and shape by shape against a model built from
+        ``config``.
+    """
+    state = strip_prefix(state)
+    if "pixel_view_weight.conv.1.weight" not in state or "conv_hidden_1.weight" not in state:
+        raise MochaFormatError(source, "not an IGEV-MVS checkpoint: no pixel_view_weight / conv_hidden_1 weights")
+    config = igev_mvs_config(timm_stem_act, iters)
+    with torch.device("meta"):
+        reference = MochaMVS(config).state_dict()
+    out: dict[str, torch.Tensor] = {}
+    for name, tensor in state.items():
+        if not isinstance(tensor, torch.Tensor):
+            raise MochaFormatError(source, f"entry {name!r} is not a tensor")
+        ours = map_igev_mvs_key(name)
+        if ours is None:
+            continue
+        if ours not in reference:
+            raise MochaFormatError(source, f"unexpected key {name!r} for IGEV-MVS")
+        if tuple(tensor.shape) != tuple(reference[ours].shape):
+            raise MochaFormatError(source, f"{name!r} has shape {tuple(tensor.shape)}, expected "
+                                           f"{tuple(reference[ours].shape)} for IGEV-MVS")
+        out[ours] = tensor.detach().clone().contiguous()
+    missing = [k for k in reference if k not in out]
+    if missing:
+        raise MochaFormatError(source, f"missing {len(missing)} tensors for IGEV-MVS, e.g. {missing[0]!r}")
+    return config, out
