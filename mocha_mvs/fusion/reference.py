@@ -16,7 +16,7 @@ import numpy as np
 from mocha_core.geometry import MIN_VISIBLE_DEPTH
 from mocha_mvs.fusion.config import FusionConfig, levels_for
 
-__all__ = ["RefView", "bilinear_zero", "pair_errors", "view_result", "fuse_reference"]
+__all__ = ["RefView", "bilinear_zero", "pair_errors", "all_pair_errors", "view_result", "fuse_reference"]
 
 
 @dataclass
@@ -89,14 +89,23 @@ def view_result(ref: RefView, errors: list, levels, keep: np.ndarray) -> tuple[n
     return passed & keep & (ref.depth > 0), depth_sum / count
 
 
-def fuse_reference(views: dict, pairs: list[tuple[int, list[int]]], config: FusionConfig) -> dict:
+def all_pair_errors(views: dict, pairs: list[tuple[int, list[int]]]) -> dict:
+    """{(ref, src): pair_errors} for every listed pair (the slow part; reusable across configurations)."""
+    return {(r, s): pair_errors(views[r], views[s]) for r, srcs in pairs for s in srcs}
+
+
+def fuse_reference(views: dict, pairs: list[tuple[int, list[int]]], config: FusionConfig,
+                   errors: dict | None = None) -> dict:
     """Fuse a scan; returns {"masks": {ref: H x W bool}, "depth": {ref: H x W}, "xyz": {ref: M x 3},
     "rgb": {ref: M x 3}, "t": the t used (None for normal)}.
 
-    ``views`` maps a view id to a :class:`RefView`; ``pairs`` lists (ref, ranked sources).
+    ``views`` maps a view id to a :class:`RefView`; ``pairs`` lists (ref, ranked sources); ``errors``
+    optionally holds :func:`all_pair_errors` of these pairs.
     """
     pairs = [(r, s[: config.num_src] if config.num_src else s) for r, s in pairs]
-    errors = {r: [pair_errors(views[r], views[s]) for s in srcs] for r, srcs in pairs}
+    if errors is None:
+        errors = all_pair_errors(views, pairs)
+    errors = {r: [errors[(r, s)] for s in srcs] for r, srcs in pairs}
     keep = {}
     for r, _ in pairs:
         v = views[r]
