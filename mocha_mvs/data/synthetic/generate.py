@@ -263,8 +263,9 @@ def generate_scan(out_root: str | os.PathLike, scan_id: int, size: tuple[int, in
     for v, T in enumerate(rig.cam_T_world):
         todo = ~seen
         seen[todo] = project_visibility(surface[todo], rig.K, T, w, h, depth=depths[v], rel_tol=0.005)
-    surface = surface[seen]
-    stl = surface[greedy_thin(surface, STL_MIN_DIST_MM, rng)].astype(np.float32)
+    # Thin the float32 values that are written, so the 0.2 mm spacing holds in the file.
+    surface = surface[seen].astype(np.float32)
+    stl = surface[greedy_thin(surface.astype(np.float64), STL_MIN_DIST_MM, rng)]
     write_ply(L.stl_path(root, scan_id), stl)
     mask, bb = observation_mask(stl.astype(np.float64))
     write_mat(L.obsmask_path(root, scan_id), {"ObsMask": mask, "BB": bb, "Res": np.array([[OBS_RES_MM]])})
