@@ -97,7 +97,8 @@ def mvs_sequence_loss(init: torch.Tensor, preds: list[torch.Tensor], gt: torch.T
         check_shape(p, ("B", 1, "H", "W"), "preds[i]", dims)
         loss_seq = loss_seq + w * _masked_mean((p.float() - gt).abs(), mask)
     loss = loss_init + loss_seq
-    return loss, {"loss_init": float(loss_init), "loss_seq": float(loss_seq), "n_valid": float(mask.sum())}
+    return loss, {"loss_init": float(loss_init.detach()), "loss_seq": float(loss_seq.detach()),
+                  "n_valid": float(mask.sum())}
 
 
 def stereo_sequence_loss(init: torch.Tensor, preds: list[torch.Tensor], gt: torch.Tensor, valid: torch.Tensor,
@@ -131,4 +132,5 @@ def stereo_sequence_loss(init: torch.Tensor, preds: list[torch.Tensor], gt: torc
         check_shape(p, ("B", 1, "H", "W"), "preds[i]", dims)
         loss_seq = loss_seq + w * _masked_mean((p.float() - gt).abs(), mask)
     loss = loss_init + loss_seq
-    return loss, {"loss_init": float(loss_init), "loss_seq": float(loss_seq), "n_valid": float(mask.sum())}
+    return loss, {"loss_init": float(loss_init.detach()), "loss_seq": float(loss_seq.detach()),
+                  "n_valid": float(mask.sum())}

@@ -23,6 +23,7 @@ COMMANDS: dict[str, str] = {
     "convert": "convert",
     "eval-dtu": "eval_dtu",
     "synth": "synth",
+    "train": "train",
 }
 
 

@@ -1,0 +1,116 @@
+"""The training config: one frozen dataclass tree, loaded with :func:`mocha_mvs.config.load_config`.
+
+``model_config`` names the head's own YAML (``configs/stereo/*.yaml`` or ``configs/mvs/*.yaml``;
+relative paths are tried next to the training config first, then from the working directory) and
+``model`` overrides its keys, so ``model.iters=4`` works on the command line like any other key.
+The resolved config (with the head's config expanded into ``model``) is what checkpoints carry.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from mocha_mvs.data.dtu import DTUTrainLayout
+from mocha_mvs.data.stereo_datasets import AugmentConfig
+
+__all__ = ["TrainConfig", "DataConfig", "OptimConfig", "HEAD_NAMES", "resolve_model_config_path"]
+
+HEAD_NAMES = ("mocha_stereo", "mocha_mvs")
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Where the data are and how items are drawn.
+
+    ``kind``: ``dtu`` (MVS, :class:`~mocha_mvs.data.dtu.DTUTrainDataset` through ``layout``) or a stereo
+    kind of :data:`mocha_mvs.data.stereo_datasets.STEREO_KINDS`. ``train_scans`` / ``val_scans``:
+    DTU scan numbers (empty: the standard splits), synthetic-stereo scans (empty: all) or Middlebury
+    scene names. ``val_root``: validation root when it differs from ``root`` (stereo).
+    """
+
+    kind: str = "dtu"
+    root: str = ""
+    val_root: str = ""
+    split: str = "training"
+    val_split: str = ""
+    train_scans: tuple[Any, ...] = ()
+    val_scans: tuple[Any, ...] = ()
+    layout: DTUTrainLayout = field(default_factory=DTUTrainLayout)
+    num_views: int = 5
+    lights: tuple[int, ...] = (0, 1, 2, 3, 4, 5, 6)
+    val_lights: tuple[int, ...] = (3,)
+    robust: bool = True
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    num_workers: int = 4
+    val_max_items: int = 0  # 0 = the whole validation set
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    """AdamW + OneCycle (linear anneal, no momentum cycling), stepped once per optimizer step.
+
+    ``total_steps = steps + extra_steps`` as upstream (``num_steps + 100``), so the last step does not
+    hit the schedule's end.
+    """
+
+    lr: float = 2e-4
+    weight_decay: float = 1e-5
+    eps: float = 1e-8
+    clip_grad: float = 1.0
+    pct_start: float = 0.01
+    extra_steps: int = 100
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything a training run needs; see ``configs/mvs/dtu.yaml`` for the DTU recipe.
+
+    ``precision``: ``mixed`` = bf16 autocast on CPU, fp16 autocast with one persistent GradScaler on
+    CUDA; ``fp32`` = none. ``freeze_bn``: ``bn2d`` puts every BatchNorm2d in eval mode (upstream's
+    ``freeze_bn``: the backbone and 2-D encoders keep their statistics), ``all`` also the 3-D ones
+    (batch-size independent), ``none`` trains them all. ``sync_bn``: SyncBatchNorm under multi-GPU DDP
+    (CUDA only; CPU/gloo DDP keeps per-process statistics). ``steps`` counts optimizer steps;
+    ``batch_size`` is per process.
+    """
+
+    head: Literal["mocha_stereo", "mocha_mvs"] = "mocha_mvs"
+    model_config: str = ""
+    model: dict[str, Any] = field(default_factory=dict)
+    init_checkpoint: str = ""
+    data: DataConfig = field(default_factory=DataConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    steps: int = 1000
+    batch_size: int = 2
+    train_iters: int = 22
+    val_iters: int = 32
+    loss_gamma: float = 0.9
+    max_disp: float = 192.0
+    precision: Literal["fp32", "mixed"] = "mixed"
+    freeze_bn: Literal["bn2d", "all", "none"] = "bn2d"
+    sync_bn: bool = True
+    seed: int = 0
+    deterministic: bool = False
+    device: str = "auto"
+    threads: int = 0
+    out_dir: str = "runs/train"
+    ckpt_every: int = 1000
+    keep_last: int = 3
+    val_every: int = 1000
+    val_at_start: bool = True
+    log_every: int = 10
+    image_every: int = 500
+    tensorboard: bool = True
+    progress: bool = True
+
+
+def resolve_model_config_path(model_config: str, train_config_path: str | None) -> str:
+    """The head config file: relative paths next to the training config first, then the cwd."""
+    if not model_config or os.path.isabs(model_config):
+        return model_config
+    if train_config_path:
+        beside = os.path.join(os.path.dirname(os.path.abspath(train_config_path)), model_config)
+        if os.path.isfile(beside):
+            return beside
+    return model_config

@@ -1,0 +1,190 @@
+"""What differs between the heads in training: building the model and the datasets, the training
+forward + loss, validation metrics and the images logged. The trainer (``trainer.py``) is the same
+for both.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+from abc import ABC, abstractmethod
+from typing import Any
+
+import numpy as np
+import torch
+
+from mocha_core.losses import mvs_sequence_loss, normalised_inverse_depth, stereo_sequence_loss
+from mocha_mvs.config import config_from_dict, config_to_dict, load_config
+from mocha_mvs.engine.config import TrainConfig
+from mocha_mvs.errors import MochaInputError
+
+__all__ = ["Task", "StereoTask", "MVSTask", "make_task"]
+
+
+class Task(ABC):
+    """Interface; see :class:`StereoTask` and :class:`MVSTask`."""
+
+    head: str = ""
+    primary_metric: str = ""  # lower is better
+
+    def __init__(self, cfg: TrainConfig, model_config_path: str):
+        self.cfg = cfg
+        self.model_config = self._resolve_model_config(model_config_path)
+
+    @abstractmethod
+    def _config_class(self):
+        """The head's config dataclass."""
+
+    def _resolve_model_config(self, path: str):
+        cls = self._config_class()
+        base = load_config(cls, path or None)
+        data = config_to_dict(base)
+        data.update(self.cfg.model)
+        model_cfg = config_from_dict(cls, data, f"{path or '<defaults>'} + model overrides")
+        if getattr(model_cfg, "head", self.head) != self.head:
+            raise MochaInputError(f"model config {path}: head {model_cfg.head!r}, the training config says "
+                                  f"{self.head!r}")
+        return model_cfg
+
+    def resolved_model_dict(self) -> dict:
+        return config_to_dict(self.model_config)
+
+
+def _to(batch: dict, device: torch.device) -> dict:
+    return {k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
+
+
+class StereoTask(Task):
+    """MoCha-Stereo: Smooth-L1 + sequence loss; validation EPE, bad-1/2/3 and D1 (pixel-pooled)."""
+
+    head = "mocha_stereo"
+    primary_metric = "epe"
+
+    def _config_class(self):
+        from mocha_mvs.stereo import StereoConfig
+
+        return StereoConfig
+
+    def build_model(self) -> torch.nn.Module:
+        from mocha_mvs.stereo import build_stereo
+
+        return build_stereo(self.model_config)
+
+    def datasets(self):
+        from mocha_mvs.data.stereo_datasets import StereoDataset
+
+        d = self.cfg.data
+        scenes = list(d.train_scans) or None
+        train = StereoDataset(d.kind, d.root, d.split, scenes, augment=d.augment, seed=self.cfg.seed)
+        val_scenes = list(d.val_scans) or None
+        val = StereoDataset(d.kind, d.val_root or d.root, d.val_split or d.split, val_scenes, augment=None)
+        return train, val
+
+    def loss(self, model, batch: dict, device) -> tuple[torch.Tensor, dict, dict]:
+        b = _to(batch, device)
+        init, preds = model(b["left"], b["right"], iters=self.cfg.train_iters, test_mode=False)
+        loss, scalars = stereo_sequence_loss(init, preds, b["disp"], b["valid"], self.cfg.loss_gamma,
+                                             self.cfg.max_disp)
+        return loss, scalars, {"disp_pred": preds[-1][0].detach().float(), "disp_gt": b["disp"][0]}
+
+    @torch.no_grad()
+    def validate(self, model, loader, device, autocast) -> dict[str, float]:
+        from mocha_mvs.evaluation.metrics import StereoEvaluator
+
+        ev = StereoEvaluator(max_disp=self.cfg.max_disp)
+        for batch in loader:
+            b = _to(batch, device)
+            with autocast():
+                pred = model(b["left"], b["right"], iters=self.cfg.val_iters, test_mode=True)
+            for i in range(pred.shape[0]):
+                ev.process(pred[i, 0].float(), b["disp"][i, 0], b["valid"][i, 0])
+        return ev.evaluate()
+
+    @staticmethod
+    def images(vis: dict) -> dict[str, torch.Tensor]:
+        gt = vis["disp_gt"]
+        top = float(gt.max()) if float(gt.max()) > 0 else 1.0
+        return {k: (v / top).clamp(0, 1).cpu() for k, v in vis.items()}
+
+
+class MVSTask(Task):
+    """MoCha-MVS on DTU-layout data: L1 on normalised inverse depth; validation mean |depth error| (mm)
+    and the share of pixels under 2 mm and 4 mm (the masked GT pixels of each reference view)."""
+
+    head = "mocha_mvs"
+    primary_metric = "abs_err_mm"
+
+    def _config_class(self):
+        cls_name, _ = self._mvs_names()
+        return getattr(self._mvs_module(), cls_name)
+
+    @staticmethod
+    def _mvs_module():
+        try:
+            return importlib.import_module("mocha_mvs.mvs")
+        except ModuleNotFoundError as e:
+            raise MochaInputError("head 'mocha_mvs': the MVS head (mocha_mvs/mvs.py) is not in this install") from e
+
+    @staticmethod
+    def _mvs_names() -> tuple[str, str]:
+        return "MVSConfig", "build_mvs"
+
+    def build_model(self) -> torch.nn.Module:
+        return getattr(self._mvs_module(), self._mvs_names()[1])(self.model_config)
+
+    def datasets(self):
+        from mocha_mvs.data.dtu import DTUTrainDataset
+        from mocha_mvs.data.splits import DTU_TRAIN, DTU_VAL
+
+        d = self.cfg.data
+        if d.kind != "dtu":
+            raise MochaInputError(f"head 'mocha_mvs' trains on data.kind 'dtu', got {d.kind!r}")
+        train_scans = [int(s) for s in d.train_scans] or list(DTU_TRAIN)
+        val_scans = [int(s) for s in d.val_scans] or list(DTU_VAL)
+        train = DTUTrainDataset(d.root, train_scans, num_views=d.num_views, lights=d.lights, robust=d.robust,
+                                seed=self.cfg.seed, layout=d.layout)
+        val = DTUTrainDataset(d.val_root or d.root, val_scans, num_views=d.num_views, lights=d.val_lights,
+                              robust=False, seed=self.cfg.seed, layout=d.layout)
+        return train, val
+
+    def _forward(self, model, b: dict, iters: int, test_mode: bool) -> Any:
+        return model(b["images"], b["intrinsics"], b["cam_T_world"], b["depth_min"], b["depth_max"], iters=iters,
+                     test_mode=test_mode)
+
+    def loss(self, model, batch: dict, device) -> tuple[torch.Tensor, dict, dict]:
+        b = _to(batch, device)
+        init, preds = self._forward(model, b, self.cfg.train_iters, test_mode=False)
+        gt = normalised_inverse_depth(b["depth"], b["depth_min"], b["depth_max"])
+        loss, scalars = mvs_sequence_loss(init, preds, gt, b["mask"], self.cfg.loss_gamma)
+        return loss, scalars, {"n_pred": preds[-1][0].detach().float(), "n_gt": gt[0] * b["mask"][0]}
+
+    @torch.no_grad()
+    def validate(self, model, loader, device, autocast) -> dict[str, float]:
+        err_sum, n, under2, under4 = 0.0, 0, 0, 0
+        for batch in loader:
+            b = _to(batch, device)
+            with autocast():
+                out = self._forward(model, b, self.cfg.val_iters, test_mode=True)
+            depth = out["depth"] if isinstance(out, dict) else out
+            err = (depth.float() - b["depth"]).abs()[b["mask"]]
+            err_sum += float(err.sum())
+            n += err.numel()
+            under2 += int((err < 2.0).sum())
+            under4 += int((err < 4.0).sum())
+        if n == 0:
+            return {"abs_err_mm": math.nan, "pct_2mm": math.nan, "pct_4mm": math.nan, "n_valid": 0.0}
+        return {"abs_err_mm": err_sum / n, "pct_2mm": 100.0 * under2 / n, "pct_4mm": 100.0 * under4 / n,
+                "n_valid": float(n)}
+
+    @staticmethod
+    def images(vis: dict) -> dict[str, torch.Tensor]:
+        return {k: v.clamp(0, 1).cpu() for k, v in vis.items()}
+
+
+def make_task(cfg: TrainConfig, model_config_path: str) -> Task:
+    tasks = {"mocha_stereo": StereoTask, "mocha_mvs": MVSTask}
+    return tasks[cfg.head](cfg, model_config_path)
+
+
+def finite_or_none(metrics: dict) -> dict:
+    return {k: (float(v) if np.isfinite(v) else None) for k, v in metrics.items()}
