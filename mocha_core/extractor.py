@@ -119,7 +119,7 @@ class ContextNetwork(nn.Module):
     """RAFT-Stereo's MultiBasicEncoder on the left image: per level, a hidden-state and a context map.
 
     7x7 conv (stride 1 for ``downsample=2``, i.e. full resolution), BN, ReLU, then residual layers
-    64 -> 96 (s2) -> 128 (s2) = 1/4, 128 (s2) = 1/8, 128 (s2) = 1/16.
+    64 -> 96 (s2) -> 128 (s2) = 1/4, 128 (s2) = 1/8, 128 (s2) = 1/16 (``widths`` = (64, 96, 128) upstream).
 
     Args:
         out_dims: per output head j, a tuple ``(dim_16, dim_8, dim_4)`` (upstream order); MoCha uses
@@ -132,21 +132,22 @@ class ContextNetwork(nn.Module):
     """
 
     def __init__(self, out_dims=((128, 128, 128), (128, 128, 128)), norm: str = "batch", downsample: int = 2,
-                 num_levels: int = 3):
+                 num_levels: int = 3, widths=(64, 96, 128)):
         super().__init__()
         self.num_levels = num_levels
-        self.conv1 = nn.Conv2d(3, 64, 7, stride=1 + (downsample > 2), padding=3)
-        self.norm1 = _norm2d(norm, 64)
-        self.layer1 = self._layer(64, 64, norm, 1)
-        self.layer2 = self._layer(64, 96, norm, 1 + (downsample > 1))
-        self.layer3 = self._layer(96, 128, norm, 1 + (downsample > 0))
-        self.layer4 = self._layer(128, 128, norm, 2)
-        self.layer5 = self._layer(128, 128, norm, 2)
+        w1, w2, w3 = widths
+        self.conv1 = nn.Conv2d(3, w1, 7, stride=1 + (downsample > 2), padding=3)
+        self.norm1 = _norm2d(norm, w1)
+        self.layer1 = self._layer(w1, w1, norm, 1)
+        self.layer2 = self._layer(w1, w2, norm, 1 + (downsample > 1))
+        self.layer3 = self._layer(w2, w3, norm, 1 + (downsample > 0))
+        self.layer4 = self._layer(w3, w3, norm, 2)
+        self.layer5 = self._layer(w3, w3, norm, 2)
         self.outputs04 = nn.ModuleList(
-            nn.Sequential(ResidualBlock(128, 128, norm), nn.Conv2d(128, d[2], 3, padding=1)) for d in out_dims)
+            nn.Sequential(ResidualBlock(w3, w3, norm), nn.Conv2d(w3, d[2], 3, padding=1)) for d in out_dims)
         self.outputs08 = nn.ModuleList(
-            nn.Sequential(ResidualBlock(128, 128, norm), nn.Conv2d(128, d[1], 3, padding=1)) for d in out_dims)
-        self.outputs16 = nn.ModuleList(nn.Conv2d(128, d[0], 3, padding=1) for d in out_dims)
+            nn.Sequential(ResidualBlock(w3, w3, norm), nn.Conv2d(w3, d[1], 3, padding=1)) for d in out_dims)
+        self.outputs16 = nn.ModuleList(nn.Conv2d(w3, d[0], 3, padding=1) for d in out_dims)
 
     @staticmethod
     def _layer(in_ch: int, ch: int, norm: str, stride: int) -> nn.Sequential:

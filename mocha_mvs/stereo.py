@@ -59,6 +59,7 @@ class StereoConfig:
     stem4_channels: int = 128
     mca_windows: int = 4
     hidden_dims: tuple[int, int, int] = (128, 128, 128)
+    context_widths: tuple[int, int, int] = (64, 96, 128)
     corr_levels: int = 2
     corr_radius: int = 4
     update: Literal["lstm", "gru"] = "lstm"
@@ -152,7 +153,8 @@ class MochaStereo(nn.Module):
         self.init_upsampler = ContextUpsampler(24, cfg.stem2_channels, norm="instance")
         h4, h8, h16 = cfg.hidden_dims
         # Upstream orders the context heads (1/16, 1/8, 1/4).
-        self.cnet = ContextNetwork(out_dims=((h16, h8, h4), (h16, h8, h4)), norm="batch", downsample=2, num_levels=3)
+        self.cnet = ContextNetwork(out_dims=((h16, h8, h4), (h16, h8, h4)), norm="batch", downsample=2, num_levels=3,
+                                   widths=cfg.context_widths)
         n_gates = 4 if cfg.update == "lstm" else 3
         self.n_gates = n_gates
         self.context_zqr_convs = nn.ModuleList(nn.Conv2d(d, d * n_gates, 3, padding=1) for d in cfg.hidden_dims)

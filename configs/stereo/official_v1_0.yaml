@@ -11,6 +11,7 @@ stem2_channels: 32
 stem4_channels: 128
 mca_windows: 4
 hidden_dims: [128, 128, 128]   # 1/4, 1/8, 1/16
+context_widths: [64, 96, 128]  # context net: full res, 1/2, 1/4 and below
 corr_levels: 2
 corr_radius: 4
 update: lstm

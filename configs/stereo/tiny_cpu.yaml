@@ -12,6 +12,7 @@ stem2_channels: 16
 stem4_channels: 32
 mca_windows: 4
 hidden_dims: [32, 32, 32]
+context_widths: [16, 24, 32]
 corr_levels: 2
 corr_radius: 2
 update: lstm
