@@ -25,7 +25,7 @@ from mocha_mvs.data.synthetic.scene import SCAN_HALF_WIDTH_MM, Scene
 __all__ = ["STL_SAMPLE_DENSITY", "STL_MIN_DIST_MM", "MARGIN_MM", "OBS_RES_MM", "BB_PAD_MM",
            "PLANE_BELOW_GROUND_MM", "sample_surface", "greedy_thin", "observation_mask", "ground_plane"]
 
-STL_SAMPLE_DENSITY = 10.0  # raw samples per mm^2 before the 0.2 mm thinning (about 6 per mm^2 after)
+STL_SAMPLE_DENSITY = 8.0  # raw samples per mm^2 before the 0.2 mm thinning (about 5 per mm^2 after)
 STL_MIN_DIST_MM = 0.2
 MARGIN_MM = 10.0
 OBS_RES_MM = 2.0

@@ -1,7 +1,7 @@
 """Procedural scenes: several objects of varied shape standing on a textured ground plane.
 
 Scene frame: z up, the ground is the plane z = 0 (a 600 x 600 mm square, the "table"), objects stand
-inside a disc of radius 85 mm around the origin and reach up to ~130 mm. The DTU structured-light
+inside a disc of radius 110 mm around the origin and reach up to 150 mm. The DTU structured-light
 scanner only saw the table near the object, so the ground-truth surface (STL) covers the ground
 only within ``SCAN_HALF_WIDTH_MM`` of the origin (see ``evalgt.py``).
 
@@ -28,10 +28,11 @@ __all__ = ["SceneObject", "Scene", "make_scene", "PROFILES", "WORLD_T_SCENE", "T
 
 PROFILES = ("default", "hard")
 GROUND_HALF_MM = 300.0
-OBJECT_RADIUS_MM = 85.0
-SCAN_HALF_WIDTH_MM = 130.0
-MAX_HEIGHT_MM = 140.0
-TARGET_SCENE = np.array([0.0, 0.0, 35.0])
+OBJECT_RADIUS_MM = 110.0
+SCAN_HALF_WIDTH_MM = 140.0
+MAX_HEIGHT_MM = 150.0
+TARGET_SCENE = np.array([0.0, 0.0, 40.0])
+SIZE_SCALE = 1.35  # the base sizes below, scaled so the objects fill about half of DTU's field of view
 SINK_MM = 0.5  # objects sink slightly into the ground so no hairline gap shows under them
 
 
@@ -115,6 +116,13 @@ def _blob(rng: np.random.Generator, radius: float) -> trimesh.Trimesh:
 
 def _shape(rng: np.random.Generator, name: str) -> tuple[trimesh.Trimesh, bool]:
     """A mesh centred near the origin (before placement) and whether it is smooth-shaded."""
+    mesh, smooth = _base_shape(rng, name)
+    if name not in _THIN:
+        mesh.apply_scale(SIZE_SCALE)
+    return mesh, smooth
+
+
+def _base_shape(rng: np.random.Generator, name: str) -> tuple[trimesh.Trimesh, bool]:
     if name == "sphere":
         return trimesh.creation.icosphere(subdivisions=4, radius=rng.uniform(18, 40)), True
     if name == "ellipsoid":
@@ -188,14 +196,20 @@ def make_scene(seed: int, profile: str = "default") -> Scene:
         if footprint > OBJECT_RADIUS_MM * 0.8:
             mesh.apply_scale(OBJECT_RADIUS_MM * 0.8 / footprint)
             footprint = OBJECT_RADIUS_MM * 0.8
-        for _ in range(200):
-            pos = rng.uniform(-OBJECT_RADIUS_MM, OBJECT_RADIUS_MM, size=2)
-            if np.linalg.norm(pos) + footprint > OBJECT_RADIUS_MM:
-                continue
-            if all(np.linalg.norm(pos - p) > footprint + r + 3.0 for p, r in placed):
+        pos = None
+        for _ in range(4):  # no free spot: shrink the object and try again
+            for _ in range(60):
+                cand = rng.uniform(-OBJECT_RADIUS_MM, OBJECT_RADIUS_MM, size=2)
+                if np.linalg.norm(cand) + footprint <= OBJECT_RADIUS_MM and all(
+                        np.linalg.norm(cand - p) > footprint + r + 3.0 for p, r in placed):
+                    pos = cand
+                    break
+            if pos is not None:
                 break
-        else:
-            continue  # no free spot: leave the object out
+            mesh.apply_scale(0.75)
+            footprint *= 0.75
+        if pos is None:
+            continue
         placed.append((pos, footprint))
         mesh.apply_translation([pos[0], pos[1], -mesh.bounds[0, 2] - SINK_MM])
         shiny = bool(rng.random() < (0.4 if hard else 0.25))

@@ -66,17 +66,18 @@ class NoiseField:
         self._rotations_t = torch.from_numpy(q.astype(np.float32))  # 16 x 3 x 3 orthonormal
         self._offsets_t = torch.from_numpy(rng.uniform(0, LATTICE, size=(16, 3)).astype(np.float32))
 
-    def sample(self, points: np.ndarray, wavelengths: list[float], salt: int = 0) -> np.ndarray:
+    def sample(self, points: np.ndarray, wavelengths: list[float], salt: int = 0, first: int = 0) -> np.ndarray:
         """Raw noise in [0, 1] per octave.
 
         Args:
             points: N x 3 (mm).
             wavelengths: K lattice spacings in mm.
+            first: octave index of ``wavelengths[0]`` (selects its rotation and offset).
 
         Returns:
             K x N float32.
         """
-        j = [(k + 5 * salt) % 16 for k in range(len(wavelengths))]
+        j = [(first + k + 5 * salt) % 16 for k in range(len(wavelengths))]
         rot = self._rotations_t[j]  # K x 3 x 3
         off = self._offsets_t[j]  # K x 3
         inv_lam = torch.tensor([1.0 / lam for lam in wavelengths], dtype=torch.float32)
@@ -99,11 +100,16 @@ class NoiseField:
         Returns:
             N float64.
         """
-        raw = self.sample(points, wavelengths, salt) - np.float32(0.5)
-        lam = np.asarray(wavelengths, dtype=np.float32)[:, None]
         amp = (np.float32(gain) ** np.arange(len(wavelengths), dtype=np.float32))[:, None]
+        norm = np.float32(2.0 / amp.sum())
+        # Octaves below two footprints everywhere contribute exactly 0: skip sampling them.
+        live = [k for k, lam in enumerate(wavelengths) if lam > 2.0 * float(footprint.min(initial=np.inf))]
+        if not live:
+            return np.zeros(points.shape[0], dtype=np.float32)
+        raw = self.sample(points, [wavelengths[k] for k in live], salt, first=live[0]) - np.float32(0.5)
+        lam = np.asarray([wavelengths[k] for k in live], dtype=np.float32)[:, None]
         fade = np.clip(lam / (np.float32(2.0) * footprint.astype(np.float32)[None]) - np.float32(1.0), 0.0, 1.0)
-        return (amp * fade * raw).sum(axis=0) * np.float32(2.0 / amp.sum())
+        return (amp[live] * fade * raw).sum(axis=0) * norm
 
 
 def _octaves(base: float, smallest: float = 0.25) -> list[float]:
@@ -132,7 +138,7 @@ def albedo(material: Material, noise: NoiseField, points: np.ndarray, footprint:
     salt = m.seed % 97
     s = m.scale_mm
     if m.kind == "fbm":
-        t = 0.5 + 1.6 * noise.fbm(points, footprint, _octaves(s, 1.0), salt)
+        t = 0.5 + 2.4 * noise.fbm(points, footprint, _octaves(s, 1.0), salt)
     elif m.kind == "marble":
         turb = noise.fbm(points, footprint, _octaves(s, 1.0), salt)
         axis = np.array([0.6, 0.3, 0.74])
@@ -183,8 +189,8 @@ def random_material(rng: np.random.Generator, kind: str | None = None, shiny: bo
     scale = {"fbm": rng.uniform(12, 40), "marble": rng.uniform(10, 30), "checker": rng.uniform(8, 25),
              "spots": rng.uniform(15, 40), "stripes": rng.uniform(6, 18), "uniform": rng.uniform(30, 60)}[kind]
     fine = 0.0 if kind == "uniform" else float(rng.uniform(0.08, 0.3))
-    a = _color(rng, 0.08, 0.35)
-    b = _color(rng, 0.45, 0.9)
+    a = _color(rng, 0.03, 0.25)
+    b = _color(rng, 0.5, 0.95)
     if kind == "uniform":
         b = tuple(float(v) for v in np.clip(np.asarray(a) * 1.08 + 0.02, 0, 1))
     ks = float(rng.uniform(0.5, 0.9)) if shiny else float(rng.uniform(0.0, 0.08))
