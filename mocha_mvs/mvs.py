@@ -130,6 +130,8 @@ def index_to_depth(index_norm: torch.Tensor, depth_min: torch.Tensor, depth_max:
     """Normalised inverse-depth index (0 = depth_max, 1 = depth_min) -> depth, in float64, cast to float32.
 
     IGEV-MVS's evaluation converts with the float64 depth range; doing the same keeps the last ulps.
+    An index so far below 0 that the inverse depth is not positive gives depth 0 (invalid) instead of
+    a negative or infinite depth (IGEV-MVS never clamps; inside the range nothing changes).
 
     Args:
         index_norm: ``B x 1 x H x W``; depth_min, depth_max: ``B``.
@@ -143,7 +145,9 @@ def index_to_depth(index_norm: torch.Tensor, depth_min: torch.Tensor, depth_max:
     """
     inv_min = (1.0 / depth_min.double()).view(-1, 1, 1, 1)
     inv_max = (1.0 / depth_max.double()).view(-1, 1, 1, 1)
-    return (1.0 / (inv_max + index_norm * (inv_min - inv_max))).float()
+    inv = inv_max + index_norm * (inv_min - inv_max)
+    valid = inv > 0
+    return torch.where(valid, 1.0 / torch.where(valid, inv, torch.ones_like(inv)), torch.zeros_like(inv)).float()
 
 
 def confidence_from_volume(prob: torch.Tensor, index: torch.Tensor, radius: int = 2) -> torch.Tensor:
