@@ -20,6 +20,7 @@ COMMANDS: dict[str, str] = {
     "check": "check",
     "fuse": "fuse",
     "stereo": "stereo",
+    "mvs": "mvs",
     "convert": "convert",
     "eval-dtu": "eval_dtu",
     "synth": "synth",
