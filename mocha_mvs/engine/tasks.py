@@ -153,7 +153,8 @@ class MVSTask(Task):
 
     def loss(self, model, batch: dict, device) -> tuple[torch.Tensor, dict, dict]:
         b = _to(batch, device)
-        init, preds = self._forward(model, b, self.cfg.train_iters, test_mode=False)
+        out = self._forward(model, b, self.cfg.train_iters, test_mode=False)
+        init, preds = out["init_index_norm"], out["index_norm_iters"]
         gt = normalised_inverse_depth(b["depth"], b["depth_min"], b["depth_max"])
         loss, scalars = mvs_sequence_loss(init, preds, gt, b["mask"], self.cfg.loss_gamma)
         return loss, scalars, {"n_pred": preds[-1][0].detach().float(), "n_gt": gt[0] * b["mask"][0]}
@@ -165,7 +166,7 @@ class MVSTask(Task):
             b = _to(batch, device)
             with autocast():
                 out = self._forward(model, b, self.cfg.val_iters, test_mode=True)
-            depth = out["depth"] if isinstance(out, dict) else out
+            depth = out["depth"]
             err = (depth.float() - b["depth"]).abs()[b["mask"]]
             err_sum += float(err.sum())
             n += err.numel()

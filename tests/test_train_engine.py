@@ -1,0 +1,231 @@
+"""Issue 8: the trainer on `mocha synth` data.
+
+* the instant configs train and their validation metric improves, and their checkpoints load;
+* a run killed with SIGKILL and resumed logs the losses of an uninterrupted run (CPU, deterministic);
+* a 2-process gloo DDP run logs the losses of one process with the doubled batch;
+* bad input fails before any step and overwrites nothing.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mocha_mvs.cli import main as mocha
+from mocha_mvs.errors import MochaFormatError, MochaInputError
+
+REPO = Path(__file__).resolve().parents[1]
+STEREO = str(REPO / "configs" / "instant" / "stereo.yaml")
+MVS = str(REPO / "configs" / "instant" / "mvs.yaml")
+# Small enough for CI: 64x32 images (one 32 px block per axis for the /32 heads), 8 views, 2 scans.
+SYNTH_ARGS = ["--scans", "2", "--size", "64x32", "--views", "8", "--stereo"]
+
+
+@pytest.fixture(scope="session")
+def synth_root(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("synth_instant")
+    assert mocha(["synth", str(root), *SYNTH_ARGS]) == 0
+    return root
+
+
+def _records(out_dir: Path) -> list[dict]:
+    with open(out_dir / "metrics.jsonl") as f:
+        return [json.loads(line) for line in f]
+
+
+def _losses(out_dir: Path) -> dict[int, float]:
+    return {r["step"]: r["loss"] for r in _records(out_dir) if "loss" in r}
+
+
+def _vals(out_dir: Path) -> list[dict]:
+    return [r for r in _records(out_dir) if "val" in r]
+
+
+def _env() -> dict:
+    env = dict(os.environ)
+    env["OMP_NUM_THREADS"] = "1"
+    return env
+
+
+# Short runs for the resume and DDP tests: 32x32 stereo crops, no validation, checkpoints every 2 steps.
+def _short(root: Path, out: Path, steps: int = 5) -> list[str]:
+    return [f"data.root={root}", f"out_dir={out}", f"steps={steps}", "ckpt_every=2", "val_every=0",
+            "data.augment.crop=[32,32]", "progress=false", "tensorboard=false", "deterministic=true", "threads=1"]
+
+
+def test_instant_stereo_trains_improves_and_loads_in_mocha_stereo(synth_root, tmp_path):
+    from mocha_mvs.api import load_model
+    from mocha_mvs.engine.trainer import train
+    from mocha_mvs.io import read_pfm
+
+    out = tmp_path / "stereo"
+    result = train(STEREO, [f"data.root={synth_root}", f"out_dir={out}", "progress=false"])
+    vals = _vals(out)
+    assert [v["step"] for v in vals] == [0, 15, 30]
+    first, last = vals[0]["val"]["epe"], vals[-1]["val"]["epe"]
+    assert last < 0.8 * first, (first, last)
+    losses = _losses(out)
+    assert sorted(losses) == list(range(1, 31))
+    assert np.mean([losses[s] for s in range(26, 31)]) < np.mean([losses[s] for s in range(1, 6)])
+    assert result["best"]["metric"] == "epe" and result["best"]["value"] <= last
+    ckpts = sorted(p.name for p in (out / "checkpoints").iterdir())
+    assert ckpts == ["best", "step_00000020", "step_00000030"]  # keep_last: 2
+    assert (out / "tb").is_dir() or not _has_tensorboard()
+    model = load_model(out / "checkpoints" / "step_00000030" / "model.safetensors", expect_head="mocha_stereo")
+    assert model.config.max_disp == 32 and model.config.remp is False
+    pair = synth_root / "stereo" / "scan2" / "00000000"
+    disp_out = tmp_path / "disp.pfm"
+    rc = mocha(["stereo", "--weights", str(out / "checkpoints" / "best" / "model.safetensors"),
+                str(pair / "im0.png"), str(pair / "im1.png"), "--out", str(disp_out)])
+    assert rc == 0
+    disp, gt = read_pfm(disp_out), read_pfm(pair / "disp0GT.pfm")
+    assert disp.shape == gt.shape and np.isfinite(disp).all()
+
+
+def _has_tensorboard() -> bool:
+    try:
+        import tensorboard  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def test_instant_mvs_trains_improves_and_loads(synth_root, tmp_path):
+    import torch
+
+    from mocha_mvs.api import load_model
+    from mocha_mvs.engine.trainer import train
+
+    out = tmp_path / "mvs"
+    train(MVS, [f"data.root={synth_root}", f"out_dir={out}", "progress=false"])
+    vals = _vals(out)
+    assert [v["step"] for v in vals] == [0, 15, 30]
+    first, last = vals[0]["val"], vals[-1]["val"]
+    assert last["abs_err_mm"] < 0.8 * first["abs_err_mm"], (first, last)
+    assert last["pct_4mm"] >= first["pct_4mm"]
+    assert 0 <= last["pct_2mm"] <= last["pct_4mm"] <= 100
+    model = load_model(out / "checkpoints" / "best" / "model.safetensors", expect_head="mocha_mvs")
+    from mocha_mvs.config import load_config
+    from mocha_mvs.data.dtu import DTUTrainDataset
+    from mocha_mvs.engine.config import TrainConfig
+
+    layout = load_config(TrainConfig, MVS).data.layout
+    item = DTUTrainDataset(synth_root, [2], num_views=3, lights=[3], robust=False, layout=layout)[0]
+    with torch.no_grad():
+        pred = model(item["images"][None], item["intrinsics"][None], item["cam_T_world"][None],
+                     item["depth_min"][None], item["depth_max"][None])["depth"]
+    assert pred.shape == (1, 1, 32, 64) and torch.isfinite(pred).all()
+
+
+def test_sigkill_and_resume_reproduces_the_uninterrupted_losses(synth_root, tmp_path):
+    from mocha_mvs.engine.trainer import train
+
+    ref = tmp_path / "ref"
+    train(STEREO, _short(synth_root, ref, steps=5))
+    ref_losses = _losses(ref)
+    assert sorted(ref_losses) == [1, 2, 3, 4, 5]
+
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "mocha_mvs.cli", "train", "--config", STEREO, *_short(synth_root, out, steps=5)]
+    proc = subprocess.Popen(cmd, cwd=REPO, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.time() + 300
+    while not (out / "checkpoints" / "step_00000002").is_dir():
+        assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+        assert time.time() < deadline
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    assert proc.wait() == -signal.SIGKILL
+    assert not (out / "checkpoints" / "step_00000004").exists()  # killed mid-run, not at the end
+
+    rc = subprocess.run([*cmd, "--resume"], cwd=REPO, env=_env(), capture_output=True, text=True)
+    assert rc.returncode == 0, rc.stderr[-2000:]
+    got = _losses(out)
+    assert sorted(got) == [1, 2, 3, 4, 5]  # the killed run's extra lines were dropped, none repeated
+    np.testing.assert_allclose([got[s] for s in range(1, 6)], [ref_losses[s] for s in range(1, 6)], rtol=1e-5)
+
+
+def test_two_process_gloo_ddp_matches_one_process_with_the_doubled_batch(synth_root, tmp_path):
+    # BatchNorm statistics are per process under CPU DDP (SyncBatchNorm is CUDA-only), so both runs freeze
+    # every BN to compare the rest of the machinery: sharding, gradient averaging, rank-0 logging.
+    common = ["freeze_bn=all", "steps=3", "val_every=0", "ckpt_every=3", "data.augment.crop=[32,32]",
+              "progress=false", "tensorboard=false", "threads=1", "deterministic=true", f"data.root={synth_root}"]
+    single, ddp = tmp_path / "single", tmp_path / "ddp"
+    runs = [
+        [sys.executable, "-m", "mocha_mvs.cli", "train", "--config", STEREO, *common, "batch_size=2",
+         f"out_dir={single}"],
+        [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port",
+         str(29500 + os.getpid() % 1000), "train_dtu.py", "--config", STEREO, *common, "batch_size=1",
+         f"out_dir={ddp}"],
+    ]
+    for cmd in runs:
+        rc = subprocess.run(cmd, cwd=REPO, env=_env(), capture_output=True, text=True, timeout=600)
+        assert rc.returncode == 0, rc.stderr[-3000:]
+    a, b = _losses(single), _losses(ddp)
+    assert sorted(a) == sorted(b) == [1, 2, 3]
+    np.testing.assert_allclose([b[s] for s in (1, 2, 3)], [a[s] for s in (1, 2, 3)], rtol=2e-4)
+    assert a[3] != a[1]  # the steps did change the weights
+
+
+def test_bad_inputs_fail_before_any_step_and_overwrite_nothing(synth_root, tmp_path, capsys):
+    from mocha_mvs.engine.trainer import prepare
+
+    out = tmp_path / "bad"
+    base = [f"data.root={synth_root}", f"out_dir={out}"]
+    with pytest.raises(MochaInputError, match="stereo dataset root not found"):
+        prepare(STEREO, [*base, f"data.root={tmp_path / 'nowhere'}"])
+    with pytest.raises(MochaInputError, match=r"scan7 is in the scan list but not in the dataset"):
+        prepare(STEREO, [*base, "data.train_scans=[1,7]"])
+    with pytest.raises(MochaInputError, match="scan 7 is in the scan list but .* does not exist"):
+        prepare(MVS, [*base, "data.train_scans=[1,7]"])
+    with pytest.raises(MochaFormatError, match=r"unknown key optim.'learning_rate'; accepted: lr"):
+        prepare(STEREO, [*base, "optim.learning_rate=1"])
+    with pytest.raises(MochaFormatError, match="unknown key 'itres'"):
+        prepare(STEREO, [*base, "model.itres=3"])
+    # A dataset with a missing file: copy one scan and delete one disparity map.
+    import shutil
+
+    broken = tmp_path / "broken"
+    shutil.copytree(synth_root / "stereo" / "scan1", broken / "stereo" / "scan1")
+    (broken / "stereo" / "scan1" / "00000003" / "disp0GT.pfm").unlink()
+    with pytest.raises(MochaInputError, match="00000003/disp0GT.pfm does not exist"):
+        prepare(STEREO, [*base, f"data.root={broken}", "data.train_scans=[]", "data.val_scans=[]"])
+    assert not out.exists()  # nothing was written by any failed start
+
+    # Checkpoints of the wrong head, as init_checkpoint and as --resume; the CLI exits with status 2.
+    from mocha_mvs.api import save_model
+    from mocha_mvs.config import load_config
+    from mocha_mvs.engine.config import TrainConfig
+    from mocha_mvs.engine.tasks import make_task
+
+    cfg = load_config(TrainConfig, STEREO, base)
+    stereo_ckpt = tmp_path / "stereo.safetensors"
+    save_model(stereo_ckpt, make_task(cfg, str(REPO / "configs" / "stereo" / "tiny_cpu.yaml")).build_model())
+    with pytest.raises(MochaFormatError, match="is a 'mocha_stereo' checkpoint, this run trains 'mocha_mvs'"):
+        prepare(MVS, [*base, f"init_checkpoint={stereo_ckpt}"])
+    run_dir = tmp_path / "done"
+    from mocha_mvs.engine import checkpoint as ck
+
+    model = make_task(cfg, str(REPO / "configs" / "stereo" / "tiny_cpu.yaml")).build_model()
+    state = {"format": ck.STATE_FORMAT, "step": 1, "config": {**_resolved(cfg), "out_dir": str(run_dir)}}
+    ck.save_training_checkpoint(run_dir, 1, model, state, keep_last=1)
+    before = sorted(str(p) for p in run_dir.rglob("*"))
+    assert mocha(["train", "--config", MVS, *base, "--resume", str(run_dir / "checkpoints" / "step_00000001")]) == 2
+    assert "is a 'mocha_stereo' training checkpoint" in capsys.readouterr().err
+    # A fresh run into a folder holding checkpoints is refused instead of overwriting them.
+    assert mocha(["train", "--config", STEREO, f"data.root={synth_root}", f"out_dir={run_dir}"]) == 2
+    assert "already holds checkpoints" in capsys.readouterr().err
+    assert sorted(str(p) for p in run_dir.rglob("*")) == before
+
+
+def _resolved(cfg) -> dict:
+    from mocha_mvs.config import config_to_dict
+
+    return config_to_dict(cfg)
