@@ -100,7 +100,7 @@ def noisy_scan(tmp_path_factory):
 def _fast(noisy_scan, config, dtype=torch.float64, **kw):
     inputs = open_inputs(noisy_scan["scan"], noisy_scan["depths"], num_src=config.num_src,
                          confidence="auto" if config.conf_thresh is not None else "ignore", **kw)
-    return fuse_scan(inputs, config, dtype=dtype)
+    return fuse_scan(inputs, config, dtype=dtype, keep_pixels=True)
 
 
 # ---- equivalence with the numpy reference -------------------------------------------------------------

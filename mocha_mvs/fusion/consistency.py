@@ -184,7 +184,9 @@ def consistency_errors(ref: RefPixels, src: SourceBatch) -> ConsistencyErrors:
     """
     s, n = len(src), len(ref)
     fwd, back = src.fwd, src.back
-    hom = torch.baddbmm(fwd[:, :, 3:], fwd[:, :, :3], ref.hom.expand(s, 3, n))  # S x 3 x N
+    # One (3S x 3) @ (3 x N) product: the reference points are shared by all sources (a batched
+    # product with an inner size of 3 is ~1.5x slower on CPU).
+    hom = torch.addmm(fwd[:, :, 3].reshape(3 * s, 1), fwd[:, :, :3].reshape(3 * s, 3), ref.hom).reshape(s, 3, n)
     z = hom[:, 2:3]  # S x 1 x N source camera depth
     in_front = z[:, 0] > MIN_VISIBLE_DEPTH  # S x N
     grid = hom[:, :2] / z.clamp(min=MIN_VISIBLE_DEPTH)  # S x 2 x N, (x, y) normalised

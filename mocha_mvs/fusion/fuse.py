@@ -59,21 +59,25 @@ class FusionResult:
     Attributes:
         xyz: N x 3 float32 world points (mm for DTU).
         rgb: N x 3 uint8 colours from the reference images.
-        view: N int32 reference view of each point.
-        pixel: N int32 flat pixel index (``y * W + x``) of each point in its reference view.
-        stats: one :class:`ViewStats` per reference view.
+        pixel: N int32 flat pixel index (``y * W + x``) of each point in its reference view, or None
+            unless asked for (``fuse_scan(..., keep_pixels=True)``).
+        stats: one :class:`ViewStats` per reference view, in the order of the points.
         t: the t of the dynamic levels used (None in ``normal`` mode).
     """
 
     xyz: np.ndarray
     rgb: np.ndarray
-    view: np.ndarray
-    pixel: np.ndarray
+    pixel: np.ndarray | None = None
     stats: list[ViewStats] = field(default_factory=list)
     t: float | None = None
 
     def __len__(self) -> int:
         return int(self.xyz.shape[0])
+
+    @property
+    def view(self) -> np.ndarray:
+        """N int32 reference view of each point (points are stored view after view)."""
+        return np.repeat(np.array([s.view for s in self.stats], dtype=np.int32), [s.points for s in self.stats])
 
 
 def official_name(method: str, scan: int) -> str:
@@ -163,7 +167,7 @@ def _igev_t(views: _Views, inputs: FusionInputs, config: FusionConfig, chunk: in
 
 def fuse_scan(inputs: FusionInputs, config: FusionConfig, *, device: str | torch.device = "cpu",
               dtype: torch.dtype = torch.float32, chunk: int = DEFAULT_CHUNK,
-              log: Callable[[str], None] | None = None) -> FusionResult:
+              log: Callable[[str], None] | None = None, keep_pixels: bool = False) -> FusionResult:
     """Fuse every reference view of ``inputs``.
 
     Args:
@@ -173,6 +177,7 @@ def fuse_scan(inputs: FusionInputs, config: FusionConfig, *, device: str | torch
         dtype: working dtype of the checks (float32; float64 for the equivalence tests).
         chunk: reference pixels per batch.
         log: receives one line per event worth telling the user (warnings included).
+        keep_pixels: also return each point's pixel index (4 bytes a point; for tests and analysis).
 
     Raises:
         MochaInputError: bad inputs, or no point survived in any view.
@@ -193,7 +198,7 @@ def fuse_scan(inputs: FusionInputs, config: FusionConfig, *, device: str | torch
         def check(errors):
             return dynamic_pass(errors, scale_px, scale_rel, DYNAMIC_LEVELS)
 
-    xyz, rgb, view_ids, pixels, stats = [], [], [], [], []
+    xyz, rgb, pixels, stats = [], [], [], []
     for ref, srcs in inputs.pairs:
         keep = _keep_mask(inputs, config, ref, device)
         index, depth_avg, n_valid, n_checked = _check_view(views, ref, srcs, check, chunk, keep)
@@ -217,15 +222,15 @@ def fuse_scan(inputs: FusionInputs, config: FusionConfig, *, device: str | torch
         xyz.append(points.T.to(torch.float32).numpy())
         flat = index.cpu().numpy()
         rgb.append(image.reshape(-1, 3)[flat])
-        view_ids.append(np.full(flat.shape, ref, dtype=np.int32))
-        pixels.append(flat.astype(np.int32))
+        if keep_pixels:
+            pixels.append(flat.astype(np.int32))
+    inputs.clear_cache()  # the depth maps are not needed any more; the concatenation below is the peak
     if not xyz:
         raise MochaInputError(f"{inputs.depth_dir}: no point survived fusion in any of the {len(inputs.pairs)} "
                               f"reference views (mode {config.mode}); check the depth maps, the cameras and "
                               "the confidence threshold")
     result = FusionResult(xyz=_concat(xyz, (0, 3), np.float32), rgb=_concat(rgb, (0, 3), np.uint8),
-                          view=_concat(view_ids, (0,), np.int32), pixel=_concat(pixels, (0,), np.int32),
-                          stats=stats, t=t)
+                          pixel=_concat(pixels, (0,), np.int32) if keep_pixels else None, stats=stats, t=t)
     return result
 
 

@@ -153,6 +153,11 @@ class FusionInputs:
             self._sizes[view] = (img.shape[1], img.shape[0])
         return self._sizes[view]
 
+    def clear_cache(self) -> None:
+        """Drop the cached depth maps (they are re-read on demand)."""
+        self._cache.clear()
+        self._cached_bytes = 0
+
     def _store(self, key, value: np.ndarray) -> None:
         self._cache[key] = value
         self._cached_bytes += value.nbytes
