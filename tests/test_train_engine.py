@@ -98,11 +98,10 @@ def _has_tensorboard() -> bool:
     return True
 
 
-def test_instant_mvs_trains_improves_and_loads(synth_root, tmp_path):
-    import torch
-
+def test_instant_mvs_trains_improves_and_loads_in_mocha_mvs(synth_root, tmp_path):
     from mocha_mvs.api import load_model
     from mocha_mvs.engine.trainer import train
+    from mocha_mvs.io import read_pfm
 
     out = tmp_path / "mvs"
     train(MVS, [f"data.root={synth_root}", f"out_dir={out}", "progress=false"])
@@ -113,16 +112,14 @@ def test_instant_mvs_trains_improves_and_loads(synth_root, tmp_path):
     assert last["pct_4mm"] >= first["pct_4mm"]
     assert 0 <= last["pct_2mm"] <= last["pct_4mm"] <= 100
     model = load_model(out / "checkpoints" / "best" / "model.safetensors", expect_head="mocha_mvs")
-    from mocha_mvs.config import load_config
-    from mocha_mvs.data.dtu import DTUTrainDataset
-    from mocha_mvs.engine.config import TrainConfig
-
-    layout = load_config(TrainConfig, MVS).data.layout
-    item = DTUTrainDataset(synth_root, [2], num_views=3, lights=[3], robust=False, layout=layout)[0]
-    with torch.no_grad():
-        pred = model(item["images"][None], item["intrinsics"][None], item["cam_T_world"][None],
-                     item["depth_min"][None], item["depth_max"][None])["depth"]
-    assert pred.shape == (1, 1, 32, 64) and torch.isfinite(pred).all()
+    assert model.config.num_depths == 16
+    # The synthetic test layout (scan2/images, cams, pair.txt) through `mocha mvs`.
+    pred_dir = tmp_path / "mvs_out"
+    rc = mocha(["mvs", "--weights", str(out / "checkpoints" / "best" / "model.safetensors"), "--scan-dir",
+                str(synth_root / "scan2"), "--out", str(pred_dir), "--views", "3", "--ref-views", "0", "--no-progress"])
+    assert rc == 0
+    depth = read_pfm(pred_dir / "depth_est" / "00000000.pfm")
+    assert depth.shape == (32, 64) and np.isfinite(depth).all() and (depth > 0).mean() > 0.9
 
 
 def test_sigkill_and_resume_reproduces_the_uninterrupted_losses(synth_root, tmp_path):

@@ -1,0 +1,130 @@
+"""Training speed of the instant configs on CPU: samples/s and peak memory, fp32 against bf16 autocast.
+
+    python bench/train_speed.py [--threads 2] [--steps 8] [--size 64x32]
+
+Each (head, precision) runs in its own process (so the peak RSS is its own), on random tensors of the
+instant configs' shapes (stereo: crop 32x64 at the default size, batch 2; MVS: 3 views, batch 2), through the
+trainer's own task code (``mocha_mvs.engine.tasks``): autocast forward + loss, backward, clipping, AdamW.
+Prints samples/s, the peak RSS and the peak RSS above the process's state before the first step, and the
+bf16/fp32 ratios.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+CONFIGS = {"stereo": "configs/instant/stereo.yaml", "mvs": "configs/instant/mvs.yaml"}
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def one(head: str, precision: str, threads: int, steps: int, size: tuple[int, int]) -> dict:
+    import torch
+
+    from mocha_mvs.config import load_config
+    from mocha_mvs.engine.config import TrainConfig, resolve_model_config_path
+    from mocha_mvs.engine.tasks import make_task
+    from mocha_mvs.engine.trainer import freeze_batchnorm
+
+    torch.set_num_threads(threads)
+    path = os.path.join(REPO, CONFIGS[head])
+    cfg = load_config(TrainConfig, path, [f"precision={precision}"])
+    task = make_task(cfg, resolve_model_config_path(cfg.model_config, path))
+    torch.manual_seed(0)
+    model = task.build_model()
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
+    w, h = size
+    b = cfg.batch_size
+    g = torch.Generator().manual_seed(0)
+    if head == "stereo":
+        ch, cw = cfg.data.augment.crop
+        batch = {"left": torch.rand(b, 3, ch, cw, generator=g) * 255,
+                 "right": torch.rand(b, 3, ch, cw, generator=g) * 255,
+                 "disp": torch.rand(b, 1, ch, cw, generator=g) * 16,
+                 "valid": torch.ones(b, 1, ch, cw, dtype=torch.bool)}
+    else:
+        v = cfg.data.num_views
+        K = torch.tensor([[120.0, 0, w / 2], [0, 120.0, h / 2], [0, 0, 1]]).expand(b, v, 3, 3).clone()
+        T = torch.eye(4).expand(b, v, 4, 4).clone()
+        T[:, :, 0, 3] = torch.arange(v).float() * 20.0
+        batch = {"images": torch.rand(b, v, 3, h, w, generator=g), "intrinsics": K, "cam_T_world": T,
+                 "depth_min": torch.full((b,), 500.0), "depth_max": torch.full((b,), 900.0),
+                 "depth": 500 + 400 * torch.rand(b, 1, h, w, generator=g),
+                 "mask": torch.ones(b, 1, h, w, dtype=torch.bool)}
+    autocast = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if precision == "mixed" else None
+
+    def step():
+        model.train()
+        freeze_batchnorm(model, cfg.freeze_bn)
+        if autocast is None:
+            loss, _, _ = task.loss(model, batch, torch.device("cpu"))
+        else:
+            with autocast():
+                loss, _, _ = task.loss(model, batch, torch.device("cpu"))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+
+    base = _rss_mb()
+    step()  # warm-up (allocator, oneDNN primitive caches)
+    times = []
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        step()
+        times.append(time.perf_counter() - t0)
+    times.sort()
+    median = times[len(times) // 2]
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return {"head": head, "precision": "bf16" if precision == "mixed" else "fp32", "batch": b,
+            "samples_per_s": b / median, "median_step_s": median, "peak_rss_mb": peak,
+            "peak_above_start_mb": peak - base}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--steps", type=int, default=8)
+    ap.add_argument("--size", default="64x32", help="MVS image size WxH (multiples of 32)")
+    ap.add_argument("--one", nargs=2, metavar=("HEAD", "PRECISION"), help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    size = tuple(int(x) for x in args.size.split("x"))
+    if args.one:
+        print(json.dumps(one(args.one[0], args.one[1], args.threads, args.steps, size)))
+        return
+    with open("/proc/loadavg") as f:
+        load = f.read().split()[:3]
+    print(f"threads {args.threads}, {args.steps} timed steps (median), load average {' '.join(load)}")
+    res = {}
+    for head in ("stereo", "mvs"):
+        for precision in ("fp32", "mixed"):
+            out = subprocess.run([sys.executable, __file__, "--one", head, precision, "--threads", str(args.threads),
+                                  "--steps", str(args.steps), "--size", args.size], capture_output=True, text=True,
+                                 check=True, cwd=REPO)
+            r = json.loads(out.stdout.strip().splitlines()[-1])
+            res[head, r["precision"]] = r
+            print(f"{head:6s} {r['precision']}: {r['samples_per_s']:.2f} samples/s (batch {r['batch']}, step "
+                  f"{r['median_step_s']:.2f} s), peak RSS {r['peak_rss_mb']:.0f} MB "
+                  f"({r['peak_above_start_mb']:.0f} MB above start)")
+        f32, b16 = res[head, "fp32"], res[head, "bf16"]
+        print(f"{head:6s} bf16/fp32: speed x{b16['samples_per_s'] / f32['samples_per_s']:.2f}, "
+              f"peak memory above start x{b16['peak_above_start_mb'] / max(f32['peak_above_start_mb'], 1e-9):.2f}")
+    with open("/proc/loadavg") as f:
+        print(f"load average at the end {' '.join(f.read().split()[:3])}")
+
+
+if __name__ == "__main__":
+    main()
