@@ -346,6 +346,21 @@ def test_depth_maps_of_another_size_than_the_images(noisy_scan, tmp_path, capsys
     assert len(read_ply(tmp_path / "ok.ply")) > 500
 
 
+def test_cameras_written_beside_the_depth_maps_are_used(noisy_scan, tmp_path):
+    scan, depths = _copy_scan(noisy_scan, tmp_path)
+    for v in VIEWS:  # what `mocha mvs --image-size 80x56` leaves: depth, confidence and cams at 80x56
+        _edit_depth(depths, v, lambda d: cv2.resize(d, (80, 56), interpolation=cv2.INTER_NEAREST))
+        write_pfm(depths / "confidence" / f"{v:08d}.pfm", np.ones((56, 80), np.float32))
+        cam = find_scan(scan).camera(v)
+        write_cam(depths / "cams" / f"{v:08d}_cam.txt",
+                  CamFile(K=scale_intrinsics(cam.K, 1.0, 56 / 60), cam_T_world=cam.cam_T_world))
+    assert main(["fuse", "--scan-dir", str(scan), "--depth-dir", str(depths), "--out", str(tmp_path / "ok.ply"),
+                 "--mode", "normal"]) == 0
+    cloud = read_ply(tmp_path / "ok.ply")
+    assert len(cloud) > 500
+    assert np.median(noisy_scan["scene"].distance(cloud.xyz.astype(np.float64))) < 1.0
+
+
 def test_interrupted_write_leaves_no_ply(noisy_scan, tmp_path, monkeypatch):
     def broken_write(self, stream):
         stream.write(b"ply\nformat binary_little_endian 1.0\n")

@@ -16,11 +16,12 @@ import numpy as np
 
 from mocha_core.geometry import scale_intrinsics
 from mocha_mvs.errors import MochaFormatError, MochaInputError
+from mocha_mvs.io.cams import read_cam
 from mocha_mvs.io.images import read_image
 from mocha_mvs.io.pfm import read_pfm
 from mocha_mvs.io.scan import ScanLayout, check_image_matches_K, find_scan
 
-__all__ = ["RESCALE_CHOICES", "FusionInputs", "open_inputs", "depth_path", "confidence_path"]
+__all__ = ["RESCALE_CHOICES", "FusionInputs", "open_inputs", "depth_path", "confidence_path", "depth_cam_path"]
 
 # How to treat depth maps whose size differs from the images: refuse, scale K with the
 # pixel-centre rule of docs/CONVENTIONS.md, or MVSNet/IGEV-MVS's plain K[:2] *= s.
@@ -30,6 +31,11 @@ RESCALE_CHOICES = ("no", "pixel-center", "mvsnet")
 def depth_path(depth_dir: str, view: int) -> str:
     """``DEPTHS/depth_est/{view:08d}.pfm``."""
     return os.path.join(depth_dir, "depth_est", f"{view:08d}.pfm")
+
+
+def depth_cam_path(depth_dir: str, view: int) -> str:
+    """``DEPTHS/cams/{view:08d}_cam.txt``: the camera at the depth maps' resolution (``mocha mvs`` writes it)."""
+    return os.path.join(depth_dir, "cams", f"{view:08d}_cam.txt")
 
 
 def confidence_path(depth_dir: str, view: int) -> str:
@@ -75,6 +81,7 @@ class FusionInputs:
     _cache: OrderedDict = field(default_factory=OrderedDict, repr=False)
     _cached_bytes: int = 0
     _sizes: dict = field(default_factory=dict, repr=False)
+    _depth_cams: dict = field(default_factory=dict, repr=False)
 
     @property
     def views(self) -> list[int]:
@@ -116,10 +123,20 @@ class FusionInputs:
     def camera(self, view: int) -> tuple[np.ndarray, np.ndarray]:
         """(K at the depth-map resolution, cam_T_world) of ``view``.
 
-        Without rescaling, K must put its principal point inside the depth map; the exact image size
-        is compared with the depth map when the image is read for colours (:meth:`image`).
+        ``DEPTHS/cams/{view:08d}_cam.txt`` (what ``mocha mvs`` writes: the camera at the depth maps'
+        resolution) takes precedence over the scan's camera when it exists; its extrinsics must match
+        the scan's. Otherwise, without rescaling, K must put its principal point inside the depth map;
+        the exact image size is compared with the depth map when the image is read (:meth:`image`).
         """
         cam = self.layout.camera(view)
+        own = self._depth_cam(view)
+        if own is not None:
+            if not np.allclose(own.cam_T_world, cam.cam_T_world, rtol=0, atol=1e-4):
+                raise MochaFormatError(depth_cam_path(self.depth_dir, view), f"view {view}: extrinsics differ from "
+                                       f"the scan's {self.layout.cams[view]}")
+            check_image_matches_K(depth_path(self.depth_dir, view), depth_cam_path(self.depth_dir, view), own.K,
+                                  self.size[1], self.size[0])
+            return own.K, cam.cam_T_world
         K = cam.K
         if self.rescale != "no":
             w, h = self._image_size(view)
@@ -135,7 +152,7 @@ class FusionInputs:
         h, w = img.shape[:2]
         self._sizes[view] = (w, h)
         if (h, w) != self.size:
-            if self.rescale == "no":
+            if self.rescale == "no" and self._depth_cam(view) is None:
                 raise MochaInputError(
                     f"{depth_path(self.depth_dir, view)}: view {view}'s depth map is {self.size[1]}x{self.size[0]} but "
                     f"its image {os.path.basename(path)} is {w}x{h}; pass --rescale-cams pixel-center (or mvsnet, "
@@ -152,6 +169,12 @@ class FusionInputs:
                 raise MochaFormatError(self.layout.images[view], "OpenCV cannot decode this file as an image")
             self._sizes[view] = (img.shape[1], img.shape[0])
         return self._sizes[view]
+
+    def _depth_cam(self, view: int):
+        if view not in self._depth_cams:
+            path = depth_cam_path(self.depth_dir, view)
+            self._depth_cams[view] = read_cam(path) if os.path.isfile(path) else None
+        return self._depth_cams[view]
 
     def clear_cache(self) -> None:
         """Drop the cached depth maps (they are re-read on demand)."""
