@@ -17,8 +17,9 @@ from mocha_mvs.data.synthetic.evalgt import STL_MIN_DIST_MM, greedy_thin
 from mocha_mvs.data.synthetic.generate import dataset_rig
 from mocha_mvs.data.synthetic.matfile import write_mat
 from mocha_mvs.data.synthetic.render import NUM_LIGHTS, TEST_LIGHT, Renderer
-from mocha_mvs.data.synthetic.scene import make_scene
+from mocha_mvs.data.synthetic.scene import TARGET_SCENE, WORLD_T_SCENE, make_scene
 from mocha_mvs.data.view_selection import angle_weight, project_visibility, select_views, view_selection_scores
+from mocha_mvs.errors import MochaInputError
 from mocha_mvs.io import DepthLine, read_cam, read_image, read_mask, read_pair, read_pfm, read_ply
 from mocha_mvs.io.cams import MVSNET_NUM_DEPTHS
 from mocha_mvs.io.scan import find_scan
@@ -75,6 +76,47 @@ def test_view_selection_on_real_dtu_cameras_gives_the_official_view0_neighbours(
     # The official file lists the same set for view 0 and a similar one for view 1 (>= 8 shared).
     official = read_pair(DTU / "pair.txt")
     assert len(set(pairs.sources[1]) & set(official.sources_of(1))) >= 8
+
+
+# ---------------------------------------------------------------------------------------------- rig, scenes
+def test_rig_is_dtu_like():
+    rig = dataset_rig((400, 300), 49, seed=0)
+    assert len(rig) == 49
+    np.testing.assert_allclose(rig.K, read_cam(DTU / "quarter" / "cams" / "00000000_cam.txt").K, atol=1e-3)
+    target = WORLD_T_SCENE[:3, :3] @ TARGET_SCENE + WORLD_T_SCENE[:3, 3]
+    dist = np.linalg.norm(rig.centers - target, axis=1)
+    assert 500 < dist.min() and dist.max() < 800
+    axes = rig.cam_T_world[:, 2, :3]  # optical axes (world), rows of R
+    to_target = (target - rig.centers) / dist[:, None]
+    assert np.degrees(np.arccos(np.clip(np.sum(axes * to_target, 1), -1, 1))).max() < 8.0
+    for T in rig.cam_T_world:
+        np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-12)
+        assert np.linalg.det(T[:3, :3]) > 0
+    # Serpentine rows as DTU: consecutive views within a row are ~10 degrees apart.
+    dirs = (rig.centers - target) / dist[:, None]
+    steps = np.degrees(np.arccos(np.clip(np.sum(dirs[1:] * dirs[:-1], 1), -1, 1)))
+    row_ends = np.cumsum([5, 6, 8, 9, 10])  # first view of each new row
+    within = np.delete(steps, row_ends - 1)
+    assert 8.0 < within.min() and within.max() < 13.0
+    # Its MVSNet view selection picks most of DTU's official view-0 neighbours.
+    pts = np.random.default_rng(0).normal(size=(3000, 3)) * 40.0 + target
+    vis = np.stack([project_visibility(pts, rig.K, T, 400, 300) for T in rig.cam_T_world])
+    pairs = select_views(view_selection_scores(rig.centers, pts, vis))
+    assert len(set(pairs.sources[0]) & OFFICIAL_VIEW0) >= 7
+
+
+def test_hard_profile_adds_thin_structures_and_bad_profiles_are_refused():
+    names = [ob.name for ob in make_scene(5, "hard").objects]
+    assert names[0] == "ground" and names.count("rod") == 2 and "plate" in names
+    thin = [ob for ob in make_scene(5, "hard").objects if ob.name == "rod"]
+    for ob in thin:  # every vertex within 2.5 mm of the rod's axis
+        v = ob.mesh.vertices - ob.mesh.vertices.mean(axis=0)
+        axis = np.linalg.svd(v, full_matrices=False)[2][0]
+        assert np.linalg.norm(v - np.outer(v @ axis, axis), axis=1).max() <= 2.5 + 1e-9
+    default = [ob.name for ob in make_scene(5, "default").objects]
+    assert 4 <= len(default) - 1 <= 6 and not {"rod", "plate", "ring"} & set(default)
+    with pytest.raises(MochaInputError):
+        make_scene(5, "extreme")
 
 
 # ---------------------------------------------------------------------------------------------- layouts
