@@ -194,6 +194,14 @@ def test_bad_inputs_fail_before_any_step_and_overwrite_nothing(synth_root, tmp_p
     (broken / "stereo" / "scan1" / "00000003" / "disp0GT.pfm").unlink()
     with pytest.raises(MochaInputError, match="00000003/disp0GT.pfm does not exist"):
         prepare(STEREO, [*base, f"data.root={broken}", "data.train_scans=[]", "data.val_scans=[]"])
+    # The DTU layout checks every file an item can read, not just the first view of each scan.
+    mvs_root = tmp_path / "broken_mvs"
+    shutil.copytree(synth_root / "Cameras", mvs_root / "Cameras")
+    shutil.copytree(synth_root / "Rectified" / "scan1_train", mvs_root / "Rectified" / "scan1_train")
+    shutil.copytree(synth_root / "Depths_raw" / "scan1", mvs_root / "Depths_raw" / "scan1")
+    (mvs_root / "Depths_raw" / "scan1" / "depth_visual_0005.png").unlink()
+    with pytest.raises(MochaInputError, match=r"depth_visual_0005.png does not exist \(1 files missing"):
+        prepare(MVS, [*base, f"data.root={mvs_root}", "data.val_scans=[1]"])
     assert not out.exists()  # nothing was written by any failed start
 
     # Checkpoints of the wrong head, as init_checkpoint and as --resume; the CLI exits with status 2.

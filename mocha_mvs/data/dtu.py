@@ -76,10 +76,13 @@ class DTUTrainDataset(torch.utils.data.Dataset):
             U(0.8, 1.25), colour jitter. Off: the first sources, scale 1, no jitter.
         seed: base seed of the per-item generator.
         layout: file locations (defaults: MVSNet ``dtu_training``).
+        check_files: verify at construction that every file an item can read exists (images of every
+            light, cameras, GT depth and masks), so a missing file fails before training, not hours in.
     """
 
     def __init__(self, root: str | os.PathLike, scans, num_views: int = 5, lights=tuple(range(7)),
-                 robust: bool = True, seed: int = 0, layout: DTUTrainLayout | None = None, top_k: int = 10):
+                 robust: bool = True, seed: int = 0, layout: DTUTrainLayout | None = None, top_k: int = 10,
+                 check_files: bool = True):
         self.root = os.fspath(root)
         self.layout = layout or DTUTrainLayout()
         self.num_views = num_views
@@ -106,7 +109,23 @@ class DTUTrainDataset(torch.utils.data.Dataset):
                         raise MochaInputError(f"{pair_path}: view {ref} has {len(srcs)} sources, "
                                               f"{num_views - 1} needed")
                     self.metas.append((scan, light, ref, srcs))
+        if check_files:
+            self._check_files(pair_path)
         self._cams: dict[str, CamFile] = {}
+
+    def _check_files(self, pair_path: str) -> None:
+        sources = self.top_k if self.robust else self.num_views - 1
+        views = sorted({v for ref, srcs in zip(self.pairs.refs, self.pairs.sources) for v in [ref, *srcs[:sources]]})
+        missing: list[str] = []
+        for scan in self.scans:
+            paths = [self._camera_path(scan, v) for v in views]
+            paths += [self._path(self.layout.image_file, scan, v, light) for v in views for light in self.lights]
+            for ref in self.pairs.refs:
+                paths += [self._path(self.layout.depth_file, scan, ref), self._path(self.layout.mask_file, scan, ref)]
+            missing += [p for p in dict.fromkeys(paths) if not os.path.isfile(p)]
+        if missing:
+            raise MochaInputError(f"{self.root}: {missing[0]} does not exist ({len(missing)} files missing that "
+                                  f"{pair_path} and the scan list need)")
 
     def set_epoch(self, epoch: int) -> None:
         """Change the augmentation stream (call once per epoch; items stay deterministic per epoch)."""
