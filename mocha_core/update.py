@@ -144,6 +144,10 @@ class _MultiLevelBase(nn.Module):
         self.disp_head = DispHead(hidden_dims[0], hidden_dim=256, output_dim=1)
         self.mask_feat_4 = nn.Sequential(nn.Conv2d(hidden_dims[0], mask_channels, 3, padding=1), nn.ReLU())
 
+    def _mask(self, h4: torch.Tensor, need: bool) -> torch.Tensor | None:
+        # Only the upsampler reads the mask features; in test mode that is the last iteration only.
+        return self.mask_feat_4(h4) if need else None
+
 
 class MultiLevelLSTMUpdate(_MultiLevelBase):
     """MoCha's update: ConvLSTMs at 1/16 (Mogrifier), 1/8, 1/4.
@@ -157,7 +161,8 @@ class MultiLevelLSTMUpdate(_MultiLevelBase):
         state: ``{"h": [h4, h8, h16], "c": [c4, c8, c16]}`` (``B x hidden x h_l x w_l``); updated copy returned.
         gates: per level ``(b_i, b_f, b_c, b_o)`` from the context network.
         corr: ``B x corr_channels x H/4 x W/4``; disp: ``B x 1 x H/4 x W/4``.
-    Returns ``(state, mask_feat: B x 32 x H/4 x W/4, delta: B x 1 x H/4 x W/4)``.
+    Returns ``(state, mask_feat: B x 32 x H/4 x W/4, delta: B x 1 x H/4 x W/4)``; ``mask_feat`` is None when
+    ``need_mask=False`` (iterations whose estimate is not upsampled).
     """
 
     def __init__(self, hidden_dims=(128, 128, 128), corr_channels: int = 162, cell_aliasing: bool = True,
@@ -175,7 +180,7 @@ class MultiLevelLSTMUpdate(_MultiLevelBase):
         """Initial state from the context network's ``tanh``-ed hidden maps (upstream: c = h)."""
         return {"h": list(hidden), "c": list(hidden)}
 
-    def forward(self, state, gates, corr, disp):
+    def forward(self, state, gates, corr, disp, need_mask: bool = True):
         h = list(state["h"])
         # Aliasing: every level's cell input is that level's previous hidden state (pre-Mogrifier).
         c = list(h) if self.cell_aliasing else list(state["c"])
@@ -184,7 +189,7 @@ class MultiLevelLSTMUpdate(_MultiLevelBase):
         motion = self.encoder(disp, corr)
         c[0], h[0] = self.lstm04(c[0], h[0], *gates[0], motion, interp(h[1], h[0]))
         new_state = {"h": h, "c": list(h) if self.cell_aliasing else c}
-        return new_state, self.mask_feat_4(h[0]), self.disp_head(h[0])
+        return new_state, self._mask(h[0], need_mask), self.disp_head(h[0])
 
 
 class MultiLevelGRUUpdate(_MultiLevelBase):
@@ -207,10 +212,10 @@ class MultiLevelGRUUpdate(_MultiLevelBase):
     def init_state(self, hidden: list[torch.Tensor]) -> dict[str, list[torch.Tensor]]:
         return {"h": list(hidden)}
 
-    def forward(self, state, gates, corr, disp):
+    def forward(self, state, gates, corr, disp, need_mask: bool = True):
         h = list(state["h"])
         h[2] = self.gru16(h[2], *gates[2], pool2x(h[1]))
         h[1] = self.gru08(h[1], *gates[1], pool2x(h[0]), interp(h[2], h[1]))
         motion = self.encoder(disp, corr)
         h[0] = self.gru04(h[0], *gates[0], motion, interp(h[1], h[0]))
-        return {"h": h}, self.mask_feat_4(h[0]), self.disp_head(h[0])
+        return {"h": h}, self._mask(h[0], need_mask), self.disp_head(h[0])

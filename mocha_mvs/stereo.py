@@ -234,13 +234,14 @@ class MochaStereo(nn.Module):
             corr = lookup(disp)  # B x corr_channels x H/4 x W/4
             if rec is not None and t == 0:
                 rec["geo_feat_it1"] = corr
-            state, mask_feat, delta = self.update_block(state, gates, corr, disp)
+            last = t == iters - 1
+            state, mask_feat, delta = self.update_block(state, gates, corr, disp, need_mask=last or not test_mode)
             disp = disp + delta
             disp_iters.append(disp)
-            if test_mode and t < iters - 1:
+            if test_mode and not last:
                 continue
             disp_up = self.upsampler(disp, mask_feat, stem_2x)
-            if t == iters - 1:
+            if last:
                 if rec is not None:
                     rec["pre_remp"] = disp_up
                 if self.REMP is not None:
