@@ -188,10 +188,9 @@ def consistency_errors(ref: RefPixels, src: SourceBatch) -> ConsistencyErrors:
     # product with an inner size of 3 is ~1.5x slower on CPU).
     hom = torch.addmm(fwd[:, :, 3].reshape(3 * s, 1), fwd[:, :, :3].reshape(3 * s, 3), ref.hom).reshape(s, 3, n)
     z = hom[:, 2:3]  # S x 1 x N source camera depth
-    in_front = z[:, 0] > MIN_VISIBLE_DEPTH  # S x N
-    grid = hom[:, :2] / z.clamp(min=MIN_VISIBLE_DEPTH)  # S x 2 x N, (x, y) normalised
     # Points behind the camera can divide onto the image: send them outside (all corners read 0).
-    grid.clamp_(-_OUTSIDE_LIMIT, _OUTSIDE_LIMIT).masked_fill_(~in_front[:, None], _OUTSIDE)
+    grid = torch.where(z > MIN_VISIBLE_DEPTH, hom[:, :2] / z, _OUTSIDE)  # S x 2 x N, (x, y) normalised
+    grid.clamp_(-_OUTSIDE_LIMIT, _OUTSIDE_LIMIT)
     d_src = F.grid_sample(src.depth, grid.transpose(1, 2)[:, None], mode="bilinear", padding_mode="zeros",
                           align_corners=True)[:, 0, 0]  # S x N
     # Back-projection: z' (x', y', 1) = d_s * M (gx, gy, 1) + t.
@@ -223,11 +222,12 @@ def level_pass(errors: ConsistencyErrors, levels) -> tuple[torch.Tensor, torch.T
     consistent = None
     for level in levels:
         consistent = errors.valid & (errors.dist < level.pixel) & (errors.rel < level.rel)  # S x N
-        passed |= consistent.sum(0) >= level.min_views
+        # uint8 counts (S < 256): summing bools into int64 costs twice as much on CPU.
+        passed |= consistent.sum(0, dtype=torch.uint8) >= level.min_views
     if consistent is None:
         raise ValueError("at least one consistency level is needed")
-    depth_sum = (errors.depth * consistent).sum(0)
-    return passed, depth_sum, consistent.sum(0)
+    depth_sum = torch.where(consistent, errors.depth, 0.0).sum(0)
+    return passed, depth_sum, consistent.sum(0, dtype=torch.uint8)
 
 
 def sort_sources(values: torch.Tensor) -> list[torch.Tensor]:
@@ -282,7 +282,7 @@ def dynamic_pass(errors: ConsistencyErrors, pixel_scale: float, rel_scale: float
         if i <= len(ranked):
             passed |= ranked[i - 1] < i
     consistent = score < levels[-1]
-    return passed, (errors.depth * consistent).sum(0), consistent.sum(0)
+    return passed, torch.where(consistent, errors.depth, 0.0).sum(0), consistent.sum(0, dtype=torch.uint8)
 
 
 def dynamic_strictness(errors: ConsistencyErrors, levels=range(2, 11)) -> torch.Tensor:
