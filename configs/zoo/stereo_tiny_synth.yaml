@@ -1,0 +1,44 @@
+# The bundled model "stereo-tiny-synth" (mocha_mvs/weights/stereo-tiny-synth.safetensors): the tiny
+# CPU MoCha-Stereo (configs/stereo/tiny_cpu.yaml, REMP off) trained by `mocha train` on `mocha synth
+# --stereo` pairs. The exact commands are in tools/train_zoo.sh:
+#   mocha synth runs/zoo/synth_stereo --scans 3 --size 320x256 --views 8 --seed 202 --stereo
+#   mocha train --config configs/zoo/stereo_tiny_synth.yaml
+# Evaluated only on real pairs (skimage's Motorcycle, ../shared/data/middlebury_v2_4pairs), never trained on.
+head: mocha_stereo
+model_config: ../stereo/tiny_cpu.yaml
+model:
+  max_disp: 64
+  remp: false         # REMP's full-resolution UNet dominates the CPU step time
+  iters: 4
+data:
+  kind: synthetic
+  root: runs/zoo/synth_stereo
+  train_scans: [1, 2]
+  val_scans: [3]
+  num_workers: 0
+  val_max_items: 4
+  augment:
+    crop: [128, 192]
+    eraser_size: [16, 48]
+    yjitter: true
+steps: 300
+batch_size: 2
+train_iters: 4
+val_iters: 4
+max_disp: 64
+optim:
+  lr: 0.001
+  pct_start: 0.05
+  extra_steps: 0
+precision: fp32
+seed: 9
+threads: 1
+out_dir: runs/zoo/stereo_tiny_synth
+ckpt_every: 25
+keep_last: 2
+val_every: 100
+val_at_start: false
+log_every: 5
+image_every: 100000
+tensorboard: false
+progress: false
