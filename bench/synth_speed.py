@@ -27,21 +27,23 @@ def main() -> None:
     ap.add_argument("--stereo", action="store_true")
     a = ap.parse_args()
     size = tuple(int(v) for v in a.size.split("x"))
-    times = []
+    times, cpu = [], []
     for k in range(a.runs):
         out = tempfile.mkdtemp(prefix="synth_bench_")
         try:
             load = os.getloadavg()[0]
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             s = generate_scan(out, 1, size=size, num_views=a.views, seed=k, stereo=a.stereo, workers=a.workers)
             times.append(time.perf_counter() - t0)
-            print(f"run {k}: {times[-1]:.2f} s (load before {load:.2f}), {s.stl_points} STL points, "
-                  f"objects {', '.join(s.objects[1:])}")
+            cpu.append(time.process_time() - c0)
+            print(f"run {k}: {times[-1]:.2f} s wall, {cpu[-1]:.2f} s CPU (all threads; load before {load:.2f}), "
+                  f"{s.stl_points} STL points, objects {', '.join(s.objects[1:])}")
         finally:
             shutil.rmtree(out, ignore_errors=True)
     med = statistics.median(times)
     print(f"synth {a.views} views {a.size}{' +stereo' if a.stereo else ''}, {a.workers} workers: median {med:.2f} s "
-          f"over {a.runs} runs; target {TARGET_S:.0f} s, ratio {med / TARGET_S:.2f} (<= 1 meets the target); "
+          f"over {a.runs} runs (median CPU {statistics.median(cpu):.2f} s); target {TARGET_S:.0f} s, "
+          f"ratio {med / TARGET_S:.2f} (<= 1 meets the target); "
           f"cpus {os.cpu_count()}, load now {os.getloadavg()[0]:.2f}")
 
 
