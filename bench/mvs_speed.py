@@ -1,0 +1,149 @@
+"""Time and peak memory of one MVS depth map on CPU: the IGEV-MVS-equivalent configuration and the full
+MoCha-MVS configuration, 5 views, 32 iterations, 2 threads, at 640x512 and 1600x1152.
+
+Baseline (issue 7): the official IGEV-MVS took 188 s and 4.8 GB for one 1600x1152 depth map on a
+2-core machine; the target for the equivalent configuration is <= 0.6x both, with identical output.
+
+Each measurement runs in a fresh process (``--one``) so that its peak resident memory (``ru_maxrss``:
+weights, activations and the torch runtime together) is its own. Inputs: the DTU scan24 sample (view
+23 and its 4 best sources, the 400x300 images resized like MVSTestDataset does), IGEV-MVS recipe weights
+(``../shared/reference/random_weights.py``, the fixture's seed) for the equivalent configuration and a
+seeded default initialisation for MoCha-MVS. ``--check-chunks`` also runs the equivalent configuration
+with the whole depth range warped at once (``depth_chunk=64``) and reports the max abs difference of the
+depth maps: the chunked sweep is the same computation (0 expected).
+
+Usage: ``python bench/mvs_speed.py [--sizes 640x512 1600x1152] [--configs igev_mvs mocha_mvs] [--check-chunks]``.
+Note the machine load (``uptime``) with the figures: timings on a shared machine are upper bounds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared"
+OFFICIAL = {"time_s": 188.0, "peak_gb": 4.8}  # IGEV-MVS, 1600x1152, 5 views, 32 iterations, 2 cores
+
+
+def _scan_dir() -> str:
+    d = tempfile.mkdtemp(prefix="mvs_bench_")
+    q = SHARED / "data" / "dtu_scan24" / "quarter"
+    shutil.copytree(q / "images", os.path.join(d, "images"))
+    shutil.copytree(q / "cams", os.path.join(d, "cams"))
+    shutil.copy(SHARED / "data" / "dtu_scan24" / "pair.txt", os.path.join(d, "pair.txt"))
+    return d
+
+
+def _model(config_name: str, overrides: list[str]):
+    import torch
+
+    from mocha_mvs.checkpoints import load_state_strict
+    from mocha_mvs.config import load_config
+    from mocha_mvs.convert_igev_mvs import convert_igev_mvs
+    from mocha_mvs.mvs import MochaMVS, MVSConfig
+
+    cfg = load_config(MVSConfig, ROOT / "configs" / "mvs" / f"{config_name}.yaml", overrides)
+    torch.manual_seed(0)
+    model = MochaMVS(cfg)
+    if config_name == "igev_mvs":
+        spec = importlib.util.spec_from_file_location("random_weights", SHARED / "reference" / "random_weights.py")
+        rw = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(rw)
+        official = rw.make_state_dict(rw.read_keys(SHARED / "reference" / "igev_mvs" / "keys.tsv"))
+        _, state = convert_igev_mvs(official, "recipe", timm_stem_act=cfg.timm_stem_act)
+        load_state_strict(model, state, "recipe")
+    return model.eval()
+
+
+def run_one(config_name: str, size: str, iters: int, threads: int, overrides: list[str], save: str | None) -> dict:
+    import numpy as np
+    import torch
+
+    from mocha_mvs.data.dtu import MVSTestDataset
+
+    torch.set_num_threads(threads)
+    w, h = (int(s) for s in size.split("x"))
+    scan = _scan_dir()
+    try:
+        ds = MVSTestDataset([scan], num_views=5, image_size=(w, h), pixel_center=False, ref_views=[23])
+        item = ds[0]
+    finally:
+        shutil.rmtree(scan, ignore_errors=True)
+    model = _model(config_name, overrides)
+    rss_model = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
+    t0 = time.perf_counter()
+    with torch.inference_mode():
+        out = model(item["images"][None], item["intrinsics"][None], item["cam_T_world"][None],
+                    item["depth_min"][None].double(), item["depth_max"][None].double(), iters=iters)
+    dt = time.perf_counter() - t0
+    depth = out["depth"][0, 0].numpy()
+    if save:
+        np.save(save, depth)
+    return {"config": config_name, "size": size, "iters": iters, "threads": threads, "overrides": overrides,
+            "time_s": dt, "peak_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2,
+            "peak_after_model_gb": rss_model, "finite": bool(np.isfinite(depth).all()),
+            "depth_range": [float(depth.min()), float(depth.max())]}
+
+
+def _spawn(config_name: str, size: str, iters: int, threads: int, overrides: list[str], save: str | None = None):
+    cmd = [sys.executable, __file__, "--one", config_name, size, "--iters", str(iters), "--threads", str(threads)]
+    for o in overrides:
+        cmd += ["--override", o]
+    if save:
+        cmd += ["--save", save]
+    res = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    if res.returncode != 0:
+        raise RuntimeError(f"{config_name} {size} failed:\n{res.stderr[-2000:]}")
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--sizes", nargs="+", default=["640x512", "1600x1152"])
+    p.add_argument("--configs", nargs="+", default=["igev_mvs", "mocha_mvs"])
+    p.add_argument("--iters", type=int, default=32)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--check-chunks", action="store_true")
+    p.add_argument("--one", nargs=2, metavar=("CONFIG", "WxH"), help=argparse.SUPPRESS)
+    p.add_argument("--override", action="append", default=[], help=argparse.SUPPRESS)
+    p.add_argument("--save", default=None, help=argparse.SUPPRESS)
+    a = p.parse_args()
+    if a.one:
+        print(json.dumps(run_one(a.one[0], a.one[1], a.iters, a.threads, a.override, a.save)))
+        return 0
+    print(f"uptime: {os.popen('uptime').read().strip()}")
+    print(f"{'config':<10} {'size':>10} {'iters':>5} {'time s':>8} {'peak GB':>8} {'x time':>7} {'x mem':>6}")
+    for size in a.sizes:
+        for cfg in a.configs:
+            r = _spawn(cfg, size, a.iters, a.threads, [])
+            rt = r["time_s"] / OFFICIAL["time_s"] if size == "1600x1152" else float("nan")
+            rm = r["peak_gb"] / OFFICIAL["peak_gb"] if size == "1600x1152" else float("nan")
+            print(f"{cfg:<10} {size:>10} {a.iters:>5} {r['time_s']:8.1f} {r['peak_gb']:8.2f} {rt:7.2f} {rm:6.2f}"
+                  f"   (finite={r['finite']}, depth {r['depth_range'][0]:.1f}..{r['depth_range'][1]:.1f})", flush=True)
+    if a.check_chunks:
+        import numpy as np
+
+        with tempfile.TemporaryDirectory() as d:
+            size = a.sizes[0]
+            _spawn("igev_mvs", size, a.iters, a.threads, [], os.path.join(d, "a.npy"))
+            _spawn("igev_mvs", size, a.iters, a.threads, ["depth_chunk=64"], os.path.join(d, "b.npy"))
+            diff = float(np.abs(np.load(os.path.join(d, "a.npy")) - np.load(os.path.join(d, "b.npy"))).max())
+        print(f"depth_chunk 8 vs 64 at {size}: max |depth difference| = {diff:.3g} mm")
+    print(f"baseline: official IGEV-MVS {OFFICIAL['time_s']:.0f} s, {OFFICIAL['peak_gb']} GB at 1600x1152; "
+          f"target <= 0.6x both")
+    print(f"uptime: {os.popen('uptime').read().strip()}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
