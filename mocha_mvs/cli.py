@@ -25,6 +25,7 @@ COMMANDS: dict[str, str] = {
     "eval-dtu": "eval_dtu",
     "synth": "synth",
     "train": "train",
+    "demo": "demo",
 }
 
 
