@@ -189,24 +189,27 @@ class Renderer:
         for li, light in enumerate(lights):
             for name, inten in zip(light.lamps, light.intensities, strict=True):
                 weights[li, names.index(name)] = inten
-        ambient = np.array([light.ambient for light in lights])
+        ambient = np.array([light.ambient for light in lights], dtype=np.float32)
         n = len(hits.depth)
-        out = np.full((len(lights), n, 3), BACKGROUND, dtype=np.float32)
+        alb = np.zeros((n, 3), dtype=np.float32)
+        ks = np.zeros(n, dtype=np.float32)
+        spec_lamp = np.zeros((n, len(names)), dtype=np.float32)
+        ndl = np.clip(hits.normals @ dirs.T, 0.0, None).astype(np.float32)  # N x J (0 for misses)
         for k in np.unique(hits.obj[hits.obj >= 0]):
             sel = np.flatnonzero(hits.obj == k)
             mat = self.scene.objects[k].material
-            alb = albedo(mat, self.noise, hits.points[sel], hits.footprint[sel])  # M x 3
-            nrm = hits.normals[sel]
-            ndl = np.clip(nrm @ dirs.T, 0.0, None)  # M x J
-            diffuse = ambient[:, None] + weights @ ndl.T  # L x M
-            col = alb[None] * diffuse[:, :, None]  # L x M x 3
+            alb[sel] = albedo(mat, self.noise, hits.points[sel], hits.footprint[sel])
             if mat.ks > 0:
                 half = hits.to_camera[sel][:, None, :] + dirs[None, :, :]  # M x J x 3
                 half /= np.linalg.norm(half, axis=2, keepdims=True)
-                ndh = np.clip(np.einsum("mc,mjc->mj", nrm, half), 0.0, None)
-                spec = weights @ (ndh**mat.shininess * (ndl > 0)).T  # L x M
-                col += mat.ks * spec[:, :, None]
-            out[:, sel] = col
+                ndh = np.clip(np.einsum("mc,mjc->mj", hits.normals[sel], half), 0.0, None)
+                spec_lamp[sel] = ndh**mat.shininess * (ndl[sel] > 0)
+                ks[sel] = mat.ks
+        w32 = weights.astype(np.float32)
+        diffuse = ambient[:, None] + w32 @ ndl.T  # L x N
+        spec = (w32 @ spec_lamp.T) * ks[None]  # L x N
+        out = alb[None] * diffuse[:, :, None] + spec[:, :, None]  # L x N x 3
+        out[:, hits.obj < 0] = BACKGROUND
         return out
 
     def render(self, K: np.ndarray, cam_T_world: np.ndarray, width: int, height: int,
