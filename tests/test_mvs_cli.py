@@ -81,6 +81,8 @@ def test_mvs_errors(scan, weights, tmp_path, capsys):
     assert "multiple of 32" in capsys.readouterr().err
     assert main(base + ["--ref-views", "99", "--image-size", "128x96"]) == 2
     assert main(base + ["--views", "1"]) == 2
+    assert main(base + ["--cam-dir", "cams_1", "--image-size", "128x96"]) == 2
+    assert "cams_1/ not found" in capsys.readouterr().err
     assert main(["mvs", "--weights", str(tmp_path / "none.safetensors"), "--scan-dir", str(scan), "--out",
                  str(tmp_path)]) == 2
     assert not (tmp_path / "o").exists()

@@ -30,6 +30,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weights", required=True, help="mocha MVS checkpoint (.safetensors; see mocha convert)")
     p.add_argument("--scan-dir", required=True, help="scan folder with images/, cams/ (or cams_1/) and pair.txt")
     p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--cam-dir", default=None,
+                   help="camera folder inside the scan (default: cams/ if present, else cams_1/; IGEV-MVS reads "
+                        "cams_1/ on DTU)")
     p.add_argument("--views", type=int, default=5, help="reference + source views per depth map (5)")
     p.add_argument("--iters", type=int, default=None, help="update iterations (default: the checkpoint's, 32)")
     p.add_argument("--ref-views", type=int, nargs="+", default=None, help="only these reference views")
@@ -89,6 +92,7 @@ def run(args: argparse.Namespace) -> int:
     from mocha_mvs.io.cams import CamFile, DepthLine, write_cam
     from mocha_mvs.io.images import image_size, write_image
     from mocha_mvs.io.pfm import write_pfm
+    from mocha_mvs.io.scan import find_scan
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -100,6 +104,9 @@ def run(args: argparse.Namespace) -> int:
     dataset = MVSTestDataset([args.scan_dir], num_views=args.views, ref_views=args.ref_views,
                              pixel_center=model.config.k_scaling == "pixel_center", num_depths=args.num_depths,
                              interval_scale=args.interval_scale)
+    if args.cam_dir is not None:
+        # Same views and pairs, other cameras: only the camera folder of the indexed scan changes.
+        dataset.scans = [find_scan(args.scan_dir, cam_dir=args.cam_dir)]
     scan = dataset.scans[0]
     if args.ref_views is not None:
         unknown = sorted(set(args.ref_views) - set(scan.pairs.refs))
