@@ -37,7 +37,8 @@ def load_model(path: str | os.PathLike, device: str | torch.device = "cpu", expe
     """Load a checkpoint written by :func:`save_model` (or ``mocha convert``).
 
     Args:
-        path: ``.safetensors`` checkpoint.
+        path: ``.safetensors`` checkpoint, or the name of a bundled model (``mvs-tiny-synth``,
+            ``stereo-tiny-synth``; see :mod:`mocha_mvs.zoo`).
         device: where to put the model.
         expect_head: raise a one-line error if the checkpoint is of another head.
         overrides: ``key=value`` changes of non-architectural settings (e.g. ``iters=32``).
@@ -46,8 +47,9 @@ def load_model(path: str | os.PathLike, device: str | torch.device = "cpu", expe
         the model in eval mode; ``model.config`` is its resolved config.
     """
     from mocha_mvs.config import apply_overrides
+    from mocha_mvs.zoo import resolve
 
-    source = os.fspath(path)
+    source = resolve(path)  # a bundled model's name (mocha_mvs.zoo) or a path
     state, head, cfg_dict, _ = read_checkpoint(source)
     if expect_head is not None and head != expect_head:
         raise MochaFormatError(source, f"is a {head!r} checkpoint, expected {expect_head!r}")
