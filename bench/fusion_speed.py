@@ -69,15 +69,18 @@ def run_one(root: Path, mode: str, threads: int, device: str) -> dict:
     from mocha_mvs.io.ply import write_ply
 
     torch.set_num_threads(threads)
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    cpu_at_start = usage.ru_utime + usage.ru_stime
     start = time.perf_counter()
     inputs = open_inputs(root / "scan", root / "depths")
     result = fuse_scan(inputs, FusionConfig(mode=mode), device=device)
     fused = time.perf_counter()
     write_ply(root / f"{mode}.ply", result.xyz, rgb=result.rgb)
     end = time.perf_counter()
+    usage = resource.getrusage(resource.RUSAGE_SELF)
     return dict(mode=mode, seconds=end - start, fuse_seconds=fused - start, write_seconds=end - fused,
-                points=len(result), peak_gb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
-                t=result.t)
+                cpu_seconds=usage.ru_utime + usage.ru_stime - cpu_at_start, points=len(result),
+                peak_gb=usage.ru_maxrss / 2**20, t=result.t)
 
 
 def main() -> int:
@@ -112,8 +115,10 @@ def main() -> int:
             r = sorted(runs, key=lambda x: x["seconds"])[len(runs) // 2]
             target = TARGET_S.get(mode)
             ratio = f"{r['seconds'] / target:.2f}x of the {target:.0f} s target" if target else "no target"
+            # CPU seconds are what a loaded machine distorts least: on a quiet one, wall ~ CPU / threads.
             print(f"{mode:8s} {r['seconds']:6.1f} s per scan ({ratio}; fuse {r['fuse_seconds']:.1f} s, "
-                  f"PLY {r['write_seconds']:.1f} s), {r['points'] / 1e6:.2f} M points, peak RSS "
+                  f"PLY {r['write_seconds']:.1f} s; CPU {r['cpu_seconds']:.1f} s = "
+                  f"{r['cpu_seconds'] / args.threads:.1f} s per thread), {r['points'] / 1e6:.2f} M points, peak RSS "
                   f"{r['peak_gb']:.2f} GB ({r['peak_gb'] / TARGET_GB:.2f}x of {TARGET_GB:.0f} GB)"
                   + ("" if r["t"] is None else f", t = {r['t']:.3f}"))
         print(f"load average after: {os.getloadavg()[0]:.2f}")
