@@ -158,9 +158,8 @@ def test_two_process_gloo_ddp_matches_one_process_with_the_doubled_batch(synth_r
     runs = [
         [sys.executable, "-m", "mocha_mvs.cli", "train", "--config", STEREO, *common, "batch_size=2",
          f"out_dir={single}"],
-        [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port",
-         str(29500 + os.getpid() % 1000), "train_dtu.py", "--config", STEREO, *common, "batch_size=1",
-         f"out_dir={ddp}"],
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "train_dtu.py",
+         "--config", STEREO, *common, "batch_size=1", f"out_dir={ddp}"],
     ]
     for cmd in runs:
         rc = subprocess.run(cmd, cwd=REPO, env=_env(), capture_output=True, text=True, timeout=600)

@@ -43,6 +43,7 @@ def test_kitti_2015_and_2012_readers_use_value_over_256_and_zero_as_invalid(tmp_
         assert float(item["left"].max()) > 1.0  # [0, 255], as MoCha-Stereo takes
         np.testing.assert_allclose(item["disp"][0].numpy(), raw / 256.0, rtol=1e-6)
         assert torch.equal(item["valid"][0], torch.from_numpy(raw > 0))
+        assert len(StereoDataset(kind, root, scenes=[1])) == 1  # frames held out for validation
     cv2.imwrite(str(tmp_path / "8bit.png"), np.zeros((4, 4), np.uint8))
     with pytest.raises(MochaFormatError, match="16-bit PNG"):
         read_kitti_disparity(tmp_path / "8bit.png")

@@ -95,7 +95,7 @@ def stereo_samples(kind: str, root: str | os.PathLike, split: str = "training", 
         root: the dataset root.
         split: SceneFlow ``TRAIN``/``TEST`` (FlyingThings3D; Monkaa and Driving are added to ``TRAIN``),
             Middlebury ``F``/``H``/``Q`` resolution; ignored otherwise.
-        scenes: optional subset: synthetic scan numbers, Middlebury scene names.
+        scenes: optional subset: synthetic scan numbers, KITTI frame ids, Middlebury scene names.
     """
     root = os.fspath(root)
     if not os.path.isdir(root):
@@ -128,6 +128,8 @@ def stereo_samples(kind: str, root: str | os.PathLike, split: str = "training", 
                                          else ("colored_0", "colored_1", "disp_occ"))
         lefts = _require(sorted(glob.glob(os.path.join(root, "training", left_dir, "*_10.png"))),
                          f"training/{left_dir}/*_10.png images", root)
+        if scenes is not None:  # frame ids, e.g. "000042", to hold some out for validation
+            lefts = [p for p in lefts if os.path.basename(p)[:6] in {str(s).zfill(6) for s in scenes}]
         for left in lefts:
             name = os.path.basename(left)
             out.append((left, os.path.join(root, "training", right_dir, name),

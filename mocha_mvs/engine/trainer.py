@@ -376,7 +376,8 @@ def _train(run: _Run) -> dict:
                 logger.record(rec)
                 if step % cfg.log_every == 0 or step == cfg.steps:
                     now = time.time()
-                    logger.scalars("train", {**rec, "steps_per_s": cfg.log_every / max(now - t_last, 1e-9)}, step)
+                    logger.scalars("train", {**{k: v for k, v in rec.items() if k != "step"},
+                                             "steps_per_s": cfg.log_every / max(now - t_last, 1e-9)}, step)
                     t_last = now
                 if cfg.image_every > 0 and (step % cfg.image_every == 0 or step == 1):
                     logger.images(task.images(vis), step)
