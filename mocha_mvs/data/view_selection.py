@@ -115,18 +115,22 @@ def project_visibility(points: np.ndarray, K: np.ndarray, cam_T_world: np.ndarra
     Returns:
         N bool.
     """
-    pts_cam = points @ cam_T_world[:3, :3].T + cam_T_world[:3, 3]
-    z = pts_cam[:, 2]
-    uvw = pts_cam @ K.T
+    R, t = cam_T_world[:3, :3], cam_T_world[:3, 3]
+    uvw = points @ (K @ R).T + K @ t  # N x 3, one pass over the points
+    z = points @ R[2] + t[2]
     with np.errstate(divide="ignore", invalid="ignore"):
         u = uvw[:, 0] / uvw[:, 2]
         v = uvw[:, 1] / uvw[:, 2]
     ok = (z > 1e-6) & (u > -0.5) & (u < width - 0.5) & (v > -0.5) & (v < height - 0.5)
-    ui = np.clip(np.round(np.where(ok, u, 0)).astype(np.int64), 0, width - 1)
-    vi = np.clip(np.round(np.where(ok, v, 0)).astype(np.int64), 0, height - 1)
+    idx = np.flatnonzero(ok)
+    # Nearest pixel: u > -0.5, so floor(u + 0.5) is a truncation.
+    ui = np.minimum((u[idx] + 0.5).astype(np.int64), width - 1)
+    vi = np.minimum((v[idx] + 0.5).astype(np.int64), height - 1)
+    keep = np.ones(idx.size, dtype=bool)
     if mask is not None:
-        ok &= mask[vi, ui]
+        keep &= mask[vi, ui]
     if depth is not None:
         d = depth[vi, ui]
-        ok &= (d > 0) & (z <= d * (1.0 + rel_tol))
+        keep &= (d > 0) & (z[idx] <= d * (1.0 + rel_tol))
+    ok[idx[~keep]] = False
     return ok

@@ -260,9 +260,11 @@ def generate_scan(out_root: str | os.PathLike, scan_id: int, size: tuple[int, in
     rng = np.random.default_rng([seed, scan_id, 0xE7A1])
     surface = sample_surface(scene, rng)
     seen = np.zeros(len(surface), dtype=bool)
+    rest = np.arange(len(surface))  # points no view has seen yet; shrinks view by view
     for v, T in enumerate(rig.cam_T_world):
-        todo = ~seen
-        seen[todo] = project_visibility(surface[todo], rig.K, T, w, h, depth=depths[v], rel_tol=0.005)
+        vis = project_visibility(surface[rest], rig.K, T, w, h, depth=depths[v], rel_tol=0.005)
+        seen[rest[vis]] = True
+        rest = rest[~vis]
     # Thin the float32 values that are written, so the 0.2 mm spacing holds in the file.
     surface = surface[seen].astype(np.float32)
     stl = surface[greedy_thin(surface.astype(np.float64), STL_MIN_DIST_MM, rng)]
