@@ -31,7 +31,7 @@ from mocha_mvs.errors import MochaInputError
 from mocha_mvs.io.atomic import atomic_open
 
 __all__ = ["DEMO_SEED", "DEMO_SCAN", "MVSDemoResult", "StereoDemoResult", "run_mvs_demo", "run_stereo_demo",
-           "depth_errors", "sgbm_disparity", "fill_holes", "run_command"]
+           "depth_errors", "sgbm_disparity", "fill_holes", "mask_share", "run_command"]
 
 # The held-out scene: the bundled models were trained on seeds 101 (MVS) and 202 (stereo), see
 # configs/zoo/*.yaml; mocha synth draws rig noise and scenes from (seed, scan), so seed 9001 is unseen.
@@ -71,6 +71,11 @@ class StereoDemoResult:
     sgbm_density: float
     seconds: dict[str, float] = field(default_factory=dict)
     files: dict[str, str] = field(default_factory=dict)
+
+
+def _label(weights: str) -> str:
+    """A model's name for figures: the bundled name, or the checkpoint's file name."""
+    return os.path.basename(os.fspath(weights))
 
 
 def run_command(name: str, argv: list[str], log: io.TextIOBase | None = None) -> None:
@@ -113,9 +118,50 @@ def depth_errors(pred: list[np.ndarray], gt: list[np.ndarray]) -> dict[str, floa
             "pct_4mm": float(100 * np.mean(e < 4)), "coverage": float(100 * e.size / max(n_gt, 1))}
 
 
+def mask_share(xyz: np.ndarray, cameras: list, masks: list[np.ndarray]) -> dict[str, float]:
+    """Real-data sanity figure: how well a fused cloud agrees with object masks of independent views.
+
+    Args:
+        xyz: N x 3 points (world, the cameras' unit).
+        cameras: :class:`~mocha_mvs.io.cams.CamFile` per view, K at the size of that view's mask.
+        masks: ``H x W`` bool object masks, one per camera.
+
+    Returns:
+        ``points_inside_all``: % of the points seen by at least one view (projecting in front of it and
+        inside its image) that fall inside the mask of every view that sees them, i.e. inside the visual
+        hull of those views; ``projections_inside``: % of all (point, seeing view) projections inside
+        the mask; ``points_seen``: how many points at least one view sees.
+    """
+    import torch
+
+    from mocha_core.geometry import MIN_VISIBLE_DEPTH, project, transform_points
+
+    pts = torch.as_tensor(np.asarray(xyz, dtype=np.float64).T[None])  # 1 x 3 x N
+    n = pts.shape[-1]
+    seen = np.zeros(n, np.int64)
+    inside = np.zeros(n, np.int64)
+    for cam, mask in zip(cameras, masks, strict=True):
+        h, w = mask.shape
+        p_cam = transform_points(torch.as_tensor(cam.cam_T_world)[None], pts)
+        uv, z = project(p_cam, torch.as_tensor(cam.K)[None])
+        # Pixel centres are integers, so a pixel covers [x - 0.5, x + 0.5): round to the nearest.
+        u = torch.round(uv[0, 0]).long().numpy()
+        v = torch.round(uv[0, 1]).long().numpy()
+        vis = (z[0, 0].numpy() > MIN_VISIBLE_DEPTH) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        hit = np.zeros(n, bool)
+        hit[vis] = mask[v[vis], u[vis]]
+        seen += vis
+        inside += hit
+    any_seen = seen > 0
+    return {"points_inside_all": float(100 * np.mean(inside[any_seen] == seen[any_seen])) if any_seen.any() else 0.0,
+            "projections_inside": float(100 * inside.sum() / max(int(seen.sum()), 1)),
+            "points_seen": int(any_seen.sum())}
+
+
 def run_mvs_demo(out: str | os.PathLike, weights: str = "mvs-tiny-synth", size: tuple[int, int] = (160, 128),
                  views: int = 10, src_views: int = 5, seed: int = DEMO_SEED, iters: int | None = None,
-                 threads: int | None = None, say: Callable[[str], None] = print) -> MVSDemoResult:
+                 threads: int | None = None, conf_thresh: float = 0.3,
+                 say: Callable[[str], None] = print) -> MVSDemoResult:
     """Synthetic scan -> depth maps -> fused cloud -> DTU evaluation, writing everything under ``out``.
 
     Args:
@@ -127,6 +173,7 @@ def run_mvs_demo(out: str | os.PathLike, weights: str = "mvs-tiny-synth", size: 
         seed: ``mocha synth`` seed of the scene (the default is held out from training).
         iters: update iterations (default: the checkpoint's).
         threads: torch CPU threads (default: torch's choice).
+        conf_thresh: fusion keeps pixels with confidence above this (``mocha fuse --conf-thresh``).
         say: where progress lines go.
     """
     import torch
@@ -145,6 +192,8 @@ def run_mvs_demo(out: str | os.PathLike, weights: str = "mvs-tiny-synth", size: 
     if not os.path.isfile(weights_file):
         raise MochaInputError(f"{weights_file}: checkpoint not found (bundled: {', '.join(zoo.model_names())})")
     _prepare_out(out, ["data", "mvs", "eval"])
+    with atomic_open(out / _MARKER, "w") as f:  # marks the folder as ours before anything else is written
+        json.dump({"status": "running", "weights": weights, "seed": seed}, f)
     data, scan_dir, mvs_dir, eval_dir = out / "data", out / "data" / f"scan{DEMO_SCAN}", out / "mvs", out / "eval"
     fused = out / f"mocha{DEMO_SCAN:03d}_l3.ply"
     seconds: dict[str, float] = {}
@@ -174,7 +223,7 @@ def run_mvs_demo(out: str | os.PathLike, weights: str = "mvs-tiny-synth", size: 
 
         t0 = time.perf_counter()
         run_command("fuse", ["--scan-dir", str(scan_dir), "--depth-dir", str(mvs_dir), "--out", str(fused),
-                             "--overwrite"], log)
+                             "--overwrite", "--conf-thresh", str(conf_thresh)], log)
         seconds["fuse"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
@@ -198,8 +247,8 @@ def run_mvs_demo(out: str | os.PathLike, weights: str = "mvs-tiny-synth", size: 
         both = (g0 > 0) & (p0 > 0)
         err = np.abs(p0 - g0)
         e_view = depth_errors([p0], [g0])
-        footer = (f"held-out synthetic scan (mocha synth seed {seed}), {weights}, view {v0}: depth {lo:g}..{hi:g} mm; "
-                  f"error 0..10 mm (blue..red), mean {e_view['abs_err_mm']:.2f} mm\n"
+        footer = (f"held-out synthetic scan (mocha synth seed {seed}), {_label(weights)}, view {v0}\n"
+                  f"depth {lo:g}..{hi:g} mm; |error| 0..10 mm (blue..red), mean {e_view['abs_err_mm']:.2f} mm\n"
                   f"fused {result.n_in} points; DTU acc {result.acc:.2f} mm, comp {result.comp:.2f} mm, "
                   f"overall {result.overall:.2f} mm")
         figure = summary_figure([("reference image", image), ("GT depth", colourise(g0, lo, hi, g0 > 0)),
@@ -218,7 +267,7 @@ def run_mvs_demo(out: str | os.PathLike, weights: str = "mvs-tiny-synth", size: 
     res = MVSDemoResult(acc=result.acc, comp=result.comp, overall=result.overall, n_points=result.n_in,
                         depth=depth, seconds=seconds, files=files)
     with atomic_open(out / _MARKER, "w") as f:
-        json.dump({"acc": res.acc, "comp": res.comp, "overall": res.overall, "n_points": res.n_points,
+        json.dump({"status": "done", "acc": res.acc, "comp": res.comp, "overall": res.overall, "n_points": res.n_points,
                    "depth": depth, "seconds": seconds, "files": files, "weights": weights, "seed": seed}, f, indent=1)
     return res
 
@@ -313,14 +362,15 @@ def run_stereo_demo(out: str | os.PathLike, weights: str = "stereo-tiny-synth", 
     write_image(files["sgbm_png"], colourise(sgbm, 0.0, hi, np.isfinite(sgbm)))
     write_image(files["gt_png"], colourise(gt, 0.0, hi, valid))
     m, sg = metrics[weights], metrics["StereoSGBM"]
+    name = _label(weights)
     fig = summary_figure([("left image", left), ("GT disparity", colourise(gt, 0.0, hi, valid)),
-                          (f"{weights}", colourise(pred, 0.0, hi)),
+                          (name, colourise(pred, 0.0, hi)),
                           ("StereoSGBM", colourise(sgbm, 0.0, hi, np.isfinite(sgbm))),
-                          (f"{weights} |error| 0..4 px", error_to_colour(np.abs(pred - gt), valid, 4.0)),
+                          (f"{name} |error| 0..4 px", error_to_colour(np.abs(pred - gt), valid, 4.0)),
                           ("StereoSGBM |error| 0..4 px", error_to_colour(np.abs(sgbm - gt), valid & np.isfinite(sgbm),
                                                                            4.0))],
                          columns=2, scale=1,
-                         footer=f"Middlebury 2014 Motorcycle (skimage, {w}x{h}): {weights} EPE {m['epe']:.2f} px, "
+                         footer=f"Middlebury 2014 Motorcycle (skimage, {w}x{h}): {name} EPE {m['epe']:.2f} px, "
                                 f"bad-2 {m['bad_2.0']:.1f} %; StereoSGBM EPE {sg['epe']:.2f} px, bad-2 "
                                 f"{sg['bad_2.0']:.1f} % (holes filled; density {density:.1f} %)")
     write_image(files["summary"], fig)

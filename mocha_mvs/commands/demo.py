@@ -25,6 +25,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--views", type=int, default=10, help="MVS demo: cameras to render, each a reference view (10)")
     p.add_argument("--src-views", type=int, default=5, help="MVS demo: views per depth map (5)")
     p.add_argument("--seed", type=int, default=None, help="MVS demo: scene seed (default: the held-out 9001)")
+    p.add_argument("--conf-thresh", type=float, default=0.3,
+                   help="MVS demo: fusion keeps pixels with confidence above this (0.3, as mocha fuse)")
     p.add_argument("--iters", type=int, default=None, help="update iterations (default: the checkpoint's)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
 
@@ -54,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
         raise MochaInputError(f"--src-views {args.src_views}: expected 2..--views ({args.views})")
     res = run_mvs_demo(args.out, weights=args.weights or "mvs-tiny-synth", size=(w, h), views=args.views,
                        src_views=args.src_views, seed=DEMO_SEED if args.seed is None else args.seed,
-                       iters=args.iters, threads=args.threads)
+                       iters=args.iters, threads=args.threads, conf_thresh=args.conf_thresh)
     s = res.seconds
     print(f"DTU evaluation (mm): acc {res.acc:.3f}  comp {res.comp:.3f}  overall {res.overall:.3f}")
     print(f"time (s): synth {s['synth']:.1f}  mvs {s['mvs']:.1f}  fuse {s['fuse']:.1f}  eval {s['eval']:.1f}  "
