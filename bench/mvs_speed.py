@@ -126,7 +126,9 @@ def main() -> int:
     for size in a.sizes:
         for cfg in a.configs:
             r = _spawn(cfg, size, a.iters, a.threads, [])
-            rt = r["time_s"] / OFFICIAL["time_s"] if size == "1600x1152" else float("nan")
+            # The baseline is one 1600x1152 depth map with 32 iterations; other settings get no ratio
+            # (memory is given a ratio at any iteration count: the peak is in the sweep/hourglass).
+            rt = r["time_s"] / OFFICIAL["time_s"] if size == "1600x1152" and a.iters == 32 else float("nan")
             rm = r["peak_gb"] / OFFICIAL["peak_gb"] if size == "1600x1152" else float("nan")
             print(f"{cfg:<10} {size:>10} {a.iters:>5} {r['time_s']:8.1f} {r['peak_gb']:8.2f} {rt:7.2f} {rm:6.2f}"
                   f"   (finite={r['finite']}, depth {r['depth_range'][0]:.1f}..{r['depth_range'][1]:.1f})", flush=True)

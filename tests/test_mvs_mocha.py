@@ -149,7 +149,7 @@ def test_plane_sweep_correlation_is_the_unchunked_reference():
     for chunk in (1, 3, 7, 100):
         got = plane_sweep_correlation(ref, src, K, K, src_T_ref, depths, 2, chunk)
         assert got.shape == (b, 2, 7, h, w)
-        torch.testing.assert_close(got, full, rtol=0, atol=1e-6)
+        assert torch.equal(got, full)  # chunking the planes is the same computation, bit for bit
 
 
 def test_pixel_view_weight_and_aggregation():
@@ -202,3 +202,15 @@ def test_index_to_depth_and_confidence():
     one_hot[0, 5] = 1
     assert confidence_from_volume(one_hot, torch.tensor([[[[6.4]]]])).item() == 1.0
     assert confidence_from_volume(one_hot, torch.tensor([[[[8.6]]]])).item() == 0.0
+
+
+def test_depth_chunk_does_not_change_the_output():
+    torch.manual_seed(0)
+    a = MochaMVS(_tiny(depth_chunk=32)).eval()
+    b = MochaMVS(_tiny(depth_chunk=3)).eval()
+    b.load_state_dict(a.state_dict())
+    images, K, E, lo, hi = _scene(h=32, w=64)
+    with torch.no_grad():
+        out_a, out_b = a(images, K, E, lo, hi), b(images, K, E, lo, hi)
+    for key in ("depth", "confidence"):
+        assert torch.equal(out_a[key], out_b[key]), key
