@@ -193,14 +193,18 @@ class MochaStereo(nn.Module):
         left_n = 2 * (left / 255.0) - 1.0
         right_n = 2 * (right / 255.0) - 1.0
 
-        fl = self.feature(left_n)
-        fr = self.feature(right_n)
-        stem_2x = self.stem_2(left_n)
-        stem_2y = self.stem_2(right_n)
-        fl0 = torch.cat((fl[0], self.stem_4(stem_2x)), 1)  # B x (c4 + s4) x H/4 x W/4
-        fr0 = torch.cat((fr[0], self.stem_4(stem_2y)), 1)
-        match_left = self.match(fl0)
-        match_right = self.match(fr0)
+        b = left.shape[0]
+        # Both views through the shared networks as one batch (per-sample results are the same; one
+        # larger batch keeps both threads busy on the small 1/16 and 1/32 layers).
+        both = torch.cat((left_n, right_n), 0)  # 2B x 3 x H x W
+        feats = self.feature(both)
+        stem_2 = self.stem_2(both)
+        f0 = torch.cat((feats[0], self.stem_4(stem_2)), 1)  # 2B x (c4 + s4) x H/4 x W/4
+        match = self.match(f0)
+        fl = [f0[:b]] + [f[:b] for f in feats[1:]]
+        fr = [f0[b:]] + [f[b:] for f in feats[1:]]
+        fl0, stem_2x = fl[0], stem_2[:b]
+        match_left, match_right = match[:b], match[b:]
         d4 = self.config.max_disp // 4
         gwc = build_gwc_volume(match_left, match_right, d4, self.config.gwc_groups)  # B x G x D x H/4 x W/4
         gwc = self.corr_feature_att(self.corr_stem(gwc), fl0)
