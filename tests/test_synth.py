@@ -260,9 +260,11 @@ def _scene_seed() -> int:
 def test_stl_is_thinned_at_0_2_mm(synth):
     root, _ = synth
     stl = read_ply(layouts.stl_path(root, SCAN)).xyz.astype(np.float64)
-    d, _ = cKDTree(stl).query(stl, k=2)
-    assert d[:, 1].min() > STL_MIN_DIST_MM
-    assert np.median(d[:, 1]) < 0.5  # dense: about 6 points per mm^2
+    tree = cKDTree(stl)
+    assert len(tree.query_pairs(STL_MIN_DIST_MM)) == 0
+    some = stl[np.random.default_rng(0).choice(len(stl), 20000, replace=False)]
+    d, _ = tree.query(some, k=2)
+    assert np.median(d[:, 1]) < 0.5  # dense: about 5 points per mm^2
 
 
 def test_greedy_thin_equals_the_sequential_rule():
