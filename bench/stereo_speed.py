@@ -10,7 +10,12 @@ Each repeat runs in a fresh process so that its peak RSS is its own. Besides wal
 reports the process's own CPU seconds and the CPU seconds that *other* processes used during the run
 (from /proc/stat), so a contended run can be recognised and discarded, as the baseline's table does.
 
-    python bench/stereo_speed.py [--size 320x640] [--iters 16] [--threads 2] [--repeat 3]
+    python bench/stereo_speed.py [--size 320x640] [--iters 16] [--threads 2] [--repeat 3] [--flops]
+
+``--flops`` counts the forward's floating-point work on the meta device (no timing, immune to load)
+and the work the official code does on top of it that has no effect on the output (the 1/4 MCA
+branch, the dense all-ones "high-pass" convolutions, mask features on iterations that are not
+upsampled), which bounds what output-preserving savings can give.
 """
 
 from __future__ import annotations
@@ -64,17 +69,52 @@ def _run(args) -> None:
                       "out_mean": float(out.mean())}))
 
 
+def _flops(args) -> None:
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from mocha_mvs.config import load_config
+    from mocha_mvs.stereo import MochaStereo, StereoConfig
+
+    cfg = load_config(StereoConfig, ROOT / "configs" / "stereo" / "official_v1_1.yaml")
+    h, w = args.h, args.w
+    with torch.device("meta"):
+        model = MochaStereo(cfg).eval()
+        left = torch.zeros(1, 3, h, w)
+    counter = FlopCounterMode(display=False, depth=1)
+    with torch.inference_mode(), counter:
+        model(left, left, iters=args.iters)
+    total = counter.get_total_flops() / 1e9
+    parts = {k.split(".", 1)[1]: sum(v.values()) / 1e9 for k, v in counter.get_flop_counts().items()
+             if k.count(".") == 1}
+    h4, w4 = h // 4, w // 4
+    c4, c8, c16 = 256, 192, 448  # MCA inputs per scale (V1.1 concatenates the views: 2C)
+    dense_hp = sum(2 * (2 * c) ** 2 * 9 * (h4 * w4 // 4 ** i) for i, c in enumerate((c4, c8, c16)))
+    quarter_mca = 2 * (2 * c4 * 4 * 9 + 4 * 27 * c4) * h4 * w4
+    masks = (args.iters - 1) * 2 * 128 * 32 * 9 * h4 * w4
+    extra = (dense_hp + quarter_mca + masks) / 1e9
+    print(f"forward {h}x{w}, {args.iters} iters: {total:.1f} GFLOP; " +
+          ", ".join(f"{k} {v:.1f}" for k, v in sorted(parts.items(), key=lambda kv: -kv[1])[:6]))
+    print(f"official extra work without effect: {extra:.1f} GFLOP (dense high-pass {dense_hp / 1e9:.1f}, "
+          f"1/4 MCA {quarter_mca / 1e9:.1f}, unused mask features {masks / 1e9:.1f}) -> ours is "
+          f"{total / (total + extra):.3f}x the official work")
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--size", default="320x640", help="HxW")
     p.add_argument("--iters", type=int, default=16)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--repeat", type=int, default=3)
+    p.add_argument("--flops", action="store_true", help="count the work instead of timing it")
     p.add_argument("--_run", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args()
     args.h, args.w = (int(v) for v in args.size.lower().split("x"))
     if args._run:
         _run(args)
+        return 0
+    if args.flops:
+        _flops(args)
         return 0
     with open("/proc/loadavg") as f:
         load = f.read().split()[:3]
