@@ -7,7 +7,7 @@ import torch
 import torch.nn.functional as F
 
 from mocha_core.backbones import SmallBackbone, build_backbone
-from mocha_core.backbones.efficientnetv2 import Conv2dSame
+from mocha_core.backbones.efficientnetv2 import Conv2dSame, select_timm_state
 from mocha_core.hourglass import Hourglass3D
 from mocha_core.lookup import CombinedGeoEncodingVolume, linear_sample_1d
 from mocha_core.motif import MotifChannelAttention, high_pass
@@ -177,3 +177,17 @@ def test_backbones_shapes():
     assert effnet.channels == [32, 64, 96, 224, 384]
     keys = effnet.state_dict()
     assert "blocks.5.24.conv_pwl.weight" in keys and "blocks.6.0.conv_pw.weight" not in keys
+
+
+def test_timm_state_selection_drops_head_and_unbuilt_stages():
+    net = build_backbone("tf_efficientnetv2_l")
+    timm_like = {k: v.clone() for k, v in net.state_dict().items()}
+    timm_like.update({"blocks.6.0.conv_pw.weight": torch.zeros(1), "conv_head.weight": torch.zeros(1),
+                      "bn2.weight": torch.zeros(1), "classifier.weight": torch.zeros(1)})
+    picked = select_timm_state(net, timm_like)
+    net.load_state_dict(picked, strict=False)
+    assert "conv_head.weight" not in picked and "blocks.6.0.conv_pw.weight" not in picked
+    assert len(picked) == len(net.state_dict())
+    del timm_like["blocks.3.0.se.conv_reduce.bias"]
+    with pytest.raises(KeyError, match="se.conv_reduce.bias"):
+        select_timm_state(net, timm_like)

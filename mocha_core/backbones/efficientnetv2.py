@@ -24,7 +24,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-__all__ = ["EfficientNetV2", "TF_EFFICIENTNETV2_L", "tf_efficientnetv2_l", "Conv2dSame"]
+__all__ = ["EfficientNetV2", "TF_EFFICIENTNETV2_L", "tf_efficientnetv2_l", "Conv2dSame", "select_timm_state"]
 
 BN_EPS_TF = 1e-3
 
@@ -188,3 +188,32 @@ class EfficientNetV2(nn.Module):
 def tf_efficientnetv2_l(num_stages: int = 6) -> EfficientNetV2:
     """The ``tf_efficientnetv2_l`` trunk as MoCha-Stereo uses it (stages 0-5, outputs at 1/2..1/32)."""
     return EfficientNetV2(TF_EFFICIENTNETV2_L, 32, num_stages)
+
+
+def select_timm_state(model: EfficientNetV2, state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The entries of a timm ``tf_efficientnetv2_*`` state dict (full model or ``features_only``) that
+    ``model`` holds: the stem and the stages it builds. The classifier head (``conv_head``, ``bn2``,
+    ``classifier``) and unbuilt stages are dropped; every kept name and shape must match, and none of
+    the model's tensors may be missing, so the result loads with ``strict=True``.
+
+    Raises:
+        KeyError / ValueError naming the first missing tensor or wrong shape.
+    """
+    ours = model.state_dict()
+    n_stages = len(model.blocks)
+    out = {}
+    for k, v in state.items():
+        if k.startswith("blocks."):
+            if int(k.split(".")[1]) >= n_stages:
+                continue
+        elif not k.startswith(("conv_stem.", "bn1.")):
+            continue
+        if k not in ours:
+            raise KeyError(f"timm tensor {k!r} has no counterpart in this backbone")
+        if tuple(v.shape) != tuple(ours[k].shape):
+            raise ValueError(f"timm tensor {k!r} has shape {tuple(v.shape)}, expected {tuple(ours[k].shape)}")
+        out[k] = v
+    missing = [k for k in ours if k not in out and not k.endswith("num_batches_tracked")]
+    if missing:
+        raise KeyError(f"the timm state dict lacks {missing[0]!r} ({len(missing)} in all)")
+    return out
