@@ -46,8 +46,8 @@ def high_pass(x: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tenso
         ``B x C x H x W`` (or a pair).
 
     Example:
-        >>> high_pass(torch.ones(1, 2, 3, 3))[0, 0].tolist()[1]
-        [-1.0, -1.0, -1.0]
+        >>> high_pass(torch.ones(1, 2, 3, 3))[0, 0, 1].tolist()  # 1 - (2 * 9) / 9 inside, zero padding at edges
+        [-0.3333333730697632, -1.0, -0.3333333730697632]
     """
     s = x.sum(1, keepdim=True)
     if extra is not None:
