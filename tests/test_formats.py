@@ -205,6 +205,15 @@ def test_mask_reads_bool(tmp_path):
     assert read_mask(tmp_path / "m.png").sum() == 6
 
 
+def test_atomic_write_gets_umask_permissions(tmp_path):
+    old = os.umask(0o022)
+    try:
+        write_pfm(tmp_path / "d.pfm", np.zeros((2, 2), dtype=np.float32))
+    finally:
+        os.umask(old)
+    assert (tmp_path / "d.pfm").stat().st_mode & 0o777 == 0o644
+
+
 def test_atomic_write_leaves_nothing_on_failure(tmp_path):
     target = tmp_path / "out.bin"
     target.write_bytes(b"old")
