@@ -14,6 +14,9 @@ depth maps: the chunked sweep is the same computation (0 expected).
 
 Usage: ``python bench/mvs_speed.py [--sizes 640x512 1600x1152] [--configs igev_mvs mocha_mvs] [--check-chunks]``.
 Note the machine load (``uptime``) with the figures: timings on a shared machine are upper bounds.
+``cpu s`` is the CPU time of the forward (all threads); half of it is a lower bound of the wall time
+with 2 threads on an idle machine (perfect scaling), the figure to look at when the machine is
+oversubscribed and wall times mostly measure waiting.
 """
 
 from __future__ import annotations
@@ -82,15 +85,18 @@ def run_one(config_name: str, size: str, iters: int, threads: int, overrides: li
     model = _model(config_name, overrides)
     rss_model = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
     t0 = time.perf_counter()
+    c0 = resource.getrusage(resource.RUSAGE_SELF)
     with torch.inference_mode():
         out = model(item["images"][None], item["intrinsics"][None], item["cam_T_world"][None],
                     item["depth_min"][None].double(), item["depth_max"][None].double(), iters=iters)
     dt = time.perf_counter() - t0
+    c1 = resource.getrusage(resource.RUSAGE_SELF)
+    cpu = (c1.ru_utime - c0.ru_utime) + (c1.ru_stime - c0.ru_stime)
     depth = out["depth"][0, 0].numpy()
     if save:
         np.save(save, depth)
     return {"config": config_name, "size": size, "iters": iters, "threads": threads, "overrides": overrides,
-            "time_s": dt, "peak_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2,
+            "time_s": dt, "cpu_s": cpu, "peak_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2,
             "peak_after_model_gb": rss_model, "finite": bool(np.isfinite(depth).all()),
             "depth_range": [float(depth.min()), float(depth.max())]}
 
@@ -122,7 +128,8 @@ def main() -> int:
         print(json.dumps(run_one(a.one[0], a.one[1], a.iters, a.threads, a.override, a.save)))
         return 0
     print(f"uptime: {os.popen('uptime').read().strip()}")
-    print(f"{'config':<10} {'size':>10} {'iters':>5} {'time s':>8} {'peak GB':>8} {'x time':>7} {'x mem':>6}")
+    print(f"{'config':<10} {'size':>10} {'iters':>5} {'time s':>8} {'cpu s':>8} {'peak GB':>8} {'x time':>7} "
+          f"{'x mem':>6}")
     for size in a.sizes:
         for cfg in a.configs:
             r = _spawn(cfg, size, a.iters, a.threads, [])
@@ -130,7 +137,8 @@ def main() -> int:
             # (memory is given a ratio at any iteration count: the peak is in the sweep/hourglass).
             rt = r["time_s"] / OFFICIAL["time_s"] if size == "1600x1152" and a.iters == 32 else float("nan")
             rm = r["peak_gb"] / OFFICIAL["peak_gb"] if size == "1600x1152" else float("nan")
-            print(f"{cfg:<10} {size:>10} {a.iters:>5} {r['time_s']:8.1f} {r['peak_gb']:8.2f} {rt:7.2f} {rm:6.2f}"
+            print(f"{cfg:<10} {size:>10} {a.iters:>5} {r['time_s']:8.1f} {r.get('cpu_s', float('nan')):8.1f} "
+                  f"{r['peak_gb']:8.2f} {rt:7.2f} {rm:6.2f}"
                   f"   (finite={r['finite']}, depth {r['depth_range'][0]:.1f}..{r['depth_range'][1]:.1f})", flush=True)
     if a.check_chunks:
         import numpy as np

@@ -96,3 +96,19 @@ def test_target_size():
         target_size(1600, 1200, None, None, "x")
     with pytest.raises(MochaInputError, match="WxH"):
         target_size(1600, 1200, "1600", None, "x")
+
+
+@pytest.mark.parametrize("config", ["igev_mvs", "mocha_mvs"])
+def test_full_size_configs_run_through_mocha_mvs(config, scan, tmp_path, capsys):
+    """Both published-size configurations build from their YAML and run end to end (random weights)."""
+    torch.manual_seed(0)
+    cfg = load_config(MVSConfig, ROOT / "configs" / "mvs" / f"{config}.yaml", ["iters=1"])
+    weights = tmp_path / f"{config}.safetensors"
+    save_model(weights, MochaMVS(cfg))
+    out = tmp_path / "out"
+    assert main(["mvs", "--weights", str(weights), "--scan-dir", str(scan), "--out", str(out), "--ref-views", "23",
+                 "--image-size", "128x96", "--views", "3", "--no-progress"]) == 0
+    depth = read_pfm(output_paths(str(out), 23)["depth"])
+    conf = read_pfm(output_paths(str(out), 23)["confidence"])
+    assert depth.shape == (96, 128) and np.isfinite(depth).all() and (depth > 0).all()
+    assert np.isfinite(conf).all() and ((conf >= 0) & (conf <= 1)).all()
