@@ -7,6 +7,7 @@ output under the final name, because ``os.replace`` within one folder is atomic 
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import tempfile
 from collections.abc import Iterator
@@ -38,7 +39,9 @@ def atomic_open(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
         raise
 
 
+@functools.lru_cache(maxsize=1)
 def _umask() -> int:
+    # os.umask can only be read by setting it; do that once, not on every write (threads write too).
     mask = os.umask(0)
     os.umask(mask)
     return mask
