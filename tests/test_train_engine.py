@@ -69,17 +69,17 @@ def test_instant_stereo_trains_improves_and_loads_in_mocha_stereo(synth_root, tm
     out = tmp_path / "stereo"
     result = train(STEREO, [f"data.root={synth_root}", f"out_dir={out}", "progress=false"])
     vals = _vals(out)
-    assert [v["step"] for v in vals] == [0, 15, 30]
+    assert [v["step"] for v in vals] == [0, 10, 20]
     first, last = vals[0]["val"]["epe"], vals[-1]["val"]["epe"]
     assert last < 0.8 * first, (first, last)
     losses = _losses(out)
-    assert sorted(losses) == list(range(1, 31))
-    assert np.mean([losses[s] for s in range(26, 31)]) < np.mean([losses[s] for s in range(1, 6)])
+    assert sorted(losses) == list(range(1, 21))
+    assert np.mean([losses[s] for s in range(16, 21)]) < np.mean([losses[s] for s in range(1, 6)])
     assert result["best"]["metric"] == "epe" and result["best"]["value"] <= last
     ckpts = sorted(p.name for p in (out / "checkpoints").iterdir())
-    assert ckpts == ["best", "step_00000020", "step_00000030"]  # keep_last: 2
+    assert ckpts == ["best", "step_00000010", "step_00000020"]  # keep_last: 2
     assert (out / "tb").is_dir() or not _has_tensorboard()
-    model = load_model(out / "checkpoints" / "step_00000030" / "model.safetensors", expect_head="mocha_stereo")
+    model = load_model(out / "checkpoints" / "step_00000020" / "model.safetensors", expect_head="mocha_stereo")
     assert model.config.max_disp == 32 and model.config.remp is False
     pair = synth_root / "stereo" / "scan2" / "00000000"
     disp_out = tmp_path / "disp.pfm"
@@ -106,7 +106,7 @@ def test_instant_mvs_trains_improves_and_loads_in_mocha_mvs(synth_root, tmp_path
     out = tmp_path / "mvs"
     train(MVS, [f"data.root={synth_root}", f"out_dir={out}", "progress=false"])
     vals = _vals(out)
-    assert [v["step"] for v in vals] == [0, 15, 30]
+    assert [v["step"] for v in vals] == [0, 10, 20]
     first, last = vals[0]["val"], vals[-1]["val"]
     assert last["abs_err_mm"] < 0.8 * first["abs_err_mm"], (first, last)
     assert last["pct_4mm"] >= first["pct_4mm"]

@@ -29,7 +29,7 @@ data:
     depth_transform: none
     num_depths: 192
     interval_scale: 1.06
-steps: 30
+steps: 20
 batch_size: 2
 train_iters: 2
 val_iters: 2
@@ -43,6 +43,6 @@ threads: 2
 out_dir: runs/instant_mvs
 ckpt_every: 10
 keep_last: 2
-val_every: 15
+val_every: 10
 log_every: 5
-image_every: 15
+image_every: 10

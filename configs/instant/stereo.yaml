@@ -17,7 +17,7 @@ data:
     crop: [32, 64]
     eraser_size: [8, 16]   # the 50-100 px boxes of the full recipe would cover a whole 64 px crop
     yjitter: true
-steps: 30
+steps: 20
 batch_size: 2
 train_iters: 2
 val_iters: 2
@@ -32,6 +32,6 @@ threads: 2
 out_dir: runs/instant_stereo
 ckpt_every: 10
 keep_last: 2
-val_every: 15
+val_every: 10
 log_every: 5
-image_every: 15
+image_every: 10

@@ -150,7 +150,6 @@ def prepare(config_path: str | None, overrides: list[str] | None = None, resume:
                 resume_folder=resume)
 
 
-
 def _autocast_factory(cfg: TrainConfig, device: torch.device):
     if cfg.precision == "fp32":
         return contextlib.nullcontext
