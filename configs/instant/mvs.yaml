@@ -1,4 +1,4 @@
-# Instant MVS run (CI): a few dozen steps of a tiny MoCha-MVS on `mocha synth` scans.
+# Instant MVS run (CI): 20 steps of a tiny MoCha-MVS on `mocha synth` scans.
 # Make the data first:  mocha synth runs/synth_instant --scans 2 --size 96x64 --views 10 --stereo
 # then:                 mocha train --config configs/instant/mvs.yaml
 # The synthetic training layout is read through its full-resolution maps (Depths_raw, K of

@@ -1,4 +1,4 @@
-# Instant stereo run (CI): a few dozen steps of a tiny MoCha-Stereo on `mocha synth --stereo` pairs.
+# Instant stereo run (CI): 20 steps of a tiny MoCha-Stereo on `mocha synth --stereo` pairs.
 # Make the data first:  mocha synth runs/synth_instant --scans 2 --size 96x64 --views 10 --stereo
 # then:                 mocha train --config configs/instant/stereo.yaml
 head: mocha_stereo

@@ -20,9 +20,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import os
+
     from mocha_mvs.engine.trainer import train
 
-    result = train(args.config, args.overrides, args.resume)
+    overrides, resume = list(args.overrides), args.resume
+    if resume is not None and "=" in resume and not os.path.isdir(resume):
+        # `--resume key=value`: argparse took the first override as the optional checkpoint.
+        overrides, resume = [resume, *overrides], "latest"
+    result = train(args.config, overrides, resume)
     best = result["best"]
     if best is not None:
         print(f"mocha train: {result['step']} steps in {result['out_dir']}; best {best['metric']} "
