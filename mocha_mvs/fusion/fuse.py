@@ -198,7 +198,14 @@ def fuse_scan(inputs: FusionInputs, config: FusionConfig, *, device: str | torch
         def check(errors):
             return dynamic_pass(errors, scale_px, scale_rel, DYNAMIC_LEVELS)
 
-    xyz, rgb, pixels, stats = [], [], [], []
+    # Output buffers sized for every pixel of every reference view: np.empty only reserves address
+    # space, and pages become resident as points are written, so RSS follows the real point count.
+    # (Per-view arrays concatenated at the end sat in the malloc heap and doubled the peak.)
+    bound = len(inputs.pairs) * inputs.size[0] * inputs.size[1]
+    xyz = np.empty((bound, 3), dtype=np.float32)
+    rgb = np.empty((bound, 3), dtype=np.uint8)
+    pixels = np.empty(bound if keep_pixels else 0, dtype=np.int32)
+    stats, n = [], 0
     for ref, srcs in inputs.pairs:
         keep = _keep_mask(inputs, config, ref, device)
         index, depth_avg, n_valid, n_checked = _check_view(views, ref, srcs, check, chunk, keep)
@@ -219,31 +226,19 @@ def fuse_scan(inputs: FusionInputs, config: FusionConfig, *, device: str | torch
         # inv, not invert_pose: see consistency.source_batch (6-decimal rotations).
         world_T_cam = torch.linalg.inv(cam_T_world)[None]
         points = transform_points(world_T_cam, (rays * depth_avg.cpu().double())[None])[0]  # 3 x M
-        xyz.append(points.T.to(torch.float32).numpy())
+        m = points.shape[1]
+        xyz[n:n + m] = points.T.numpy()
         flat = index.cpu().numpy()
-        rgb.append(image.reshape(-1, 3)[flat])
+        rgb[n:n + m] = image.reshape(-1, 3)[flat]
         if keep_pixels:
-            pixels.append(flat.astype(np.int32))
-    inputs.clear_cache()  # the depth maps are not needed any more; the concatenation below is the peak
-    if not xyz:
+            pixels[n:n + m] = flat
+        n += m
+    inputs.clear_cache()
+    if n == 0:
         raise MochaInputError(f"{inputs.depth_dir}: no point survived fusion in any of the {len(inputs.pairs)} "
                               f"reference views (mode {config.mode}); check the depth maps, the cameras and "
                               "the confidence threshold")
-    result = FusionResult(xyz=_concat(xyz, (0, 3), np.float32), rgb=_concat(rgb, (0, 3), np.uint8),
-                          pixel=_concat(pixels, (0,), np.int32) if keep_pixels else None, stats=stats, t=t)
-    return result
-
-
-def _concat(parts: list[np.ndarray], empty_shape, dtype) -> np.ndarray:
-    """Concatenate into one preallocated array, freeing each part as it is copied (peak = total + one part)."""
-    total = sum(p.shape[0] for p in parts)
-    out = np.empty((total, *empty_shape[1:]), dtype=dtype)
-    at = 0
-    while parts:
-        part = parts.pop(0)
-        out[at:at + part.shape[0]] = part
-        at += part.shape[0]
-    return out
+    return FusionResult(xyz=xyz[:n], rgb=rgb[:n], pixel=pixels[:n] if keep_pixels else None, stats=stats, t=t)
 
 
 def write_cloud(path: str | os.PathLike, result: FusionResult, normals: np.ndarray | None = None) -> None:
