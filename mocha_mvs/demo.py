@@ -255,7 +255,8 @@ def run_mvs_demo(out: str | os.PathLike, weights: str = "mvs-tiny-synth", size: 
                                  ("predicted depth", colourise(p0, lo, hi, p0 > 0)),
                                  ("confidence", colourise(conf, 0.0, 1.0)),
                                  ("|error| (GT and prediction valid)", error_to_colour(err, both, 10.0)),
-                                 ("GT mask", colourise((g0 > 0).astype(float), 0.0, 1.0))],
+                                 ("|error| < 4 mm (red) of valid pixels",
+                                  colourise((err < 4.0).astype(float), 0.0, 1.0, both))],
                                 columns=3, scale=2, footer=footer)
         summary = out / "summary.png"
         write_image(summary, figure)
