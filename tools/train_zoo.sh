@@ -12,5 +12,5 @@ mocha train --config configs/zoo/stereo_tiny_synth.yaml > runs/zoo/train_stereo.
 wait
 # Export: the last checkpoint's model.safetensors is the bundled file (it embeds the resolved config).
 cp runs/zoo/mvs_tiny_synth/checkpoints/step_00000300/model.safetensors mocha_mvs/weights/mvs-tiny-synth.safetensors
-cp runs/zoo/stereo_tiny_synth/checkpoints/step_00000300/model.safetensors \
+cp runs/zoo/stereo_tiny_synth/checkpoints/step_00000120/model.safetensors \
   mocha_mvs/weights/stereo-tiny-synth.safetensors

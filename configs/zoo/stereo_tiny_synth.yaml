@@ -18,12 +18,12 @@ data:
   num_workers: 0
   val_max_items: 4
   augment:
-    crop: [128, 192]
-    eraser_size: [16, 48]
+    crop: [96, 160]
+    eraser_size: [12, 36]
     yjitter: true
-steps: 300
+steps: 120
 batch_size: 2
-train_iters: 4
+train_iters: 3
 val_iters: 4
 max_disp: 64
 optim:
@@ -36,7 +36,7 @@ threads: 1
 out_dir: runs/zoo/stereo_tiny_synth
 ckpt_every: 25
 keep_last: 2
-val_every: 100
+val_every: 60
 val_at_start: false
 log_every: 5
 image_every: 100000

@@ -16,7 +16,7 @@ HELP = "run the main job end to end on a held-out synthetic scan (or, with --ste
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", default="mocha_demo", help="output folder (default: ./mocha_demo)")
+    p.add_argument("--out", default="runs/demo", help="output folder (default: runs/demo)")
     p.add_argument("--stereo", action="store_true",
                    help="the stereo demo: skimage's Motorcycle pair, bundled stereo model beside StereoSGBM")
     p.add_argument("--weights", default=None,
