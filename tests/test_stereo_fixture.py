@@ -47,8 +47,9 @@ def run(request):
     official = {"module." + k: v for k, v in official.items()}
     config, state = convert_official(official, f"recipe {variant}")
     del official
-    model = MochaStereo(config).eval()
-    model.load_state_dict(state, strict=True)
+    with torch.device("meta"):  # skip the random init of 97 M parameters that the load overwrites
+        model = MochaStereo(config).eval()
+    model.load_state_dict(state, strict=True, assign=True)
     del state
     fx = np.load(REF / f"fixture_{variant}.npz")
     left = torch.from_numpy(fx["left"])[None].float()
