@@ -372,3 +372,36 @@ def test_interrupted_write_leaves_no_ply(noisy_scan, tmp_path, monkeypatch):
                  "--out", str(out), "--mode", "normal"])
     assert code == 130
     assert not out.exists() and list(out.parent.iterdir()) == []
+
+
+# ---- quality with the DTU evaluator on a `mocha synth` scan ---------------------------------------------
+
+def test_fused_cloud_scores_better_than_raw_depth_maps(tmp_path):
+    from mocha_mvs.data.synthetic import generate_scan, layouts
+    from mocha_mvs.evaluation.dtu import evaluate_scan, load_dtu_ground_truth
+
+    generate_scan(tmp_path, 1, size=(160, 120), num_views=12, seed=0, workers=1)
+    scan = layouts.test_scan_dir(tmp_path, 1)
+    layout = find_scan(scan)
+    rng = np.random.default_rng(0)
+    raw = []
+    for v in layout.view_ids:
+        gt = read_pfm(layouts.depth_raw_path(tmp_path, 1, v))
+        depth = gt * (1 + 0.002 * rng.standard_normal(gt.shape)).astype(np.float32)
+        # 10 % outliers 1-2 % off (6-18 mm at DTU depths): wrong but within the evaluator's 20 mm
+        # cut-off, the errors that hurt accuracy (farther ones are simply not counted).
+        bad = (rng.random(gt.shape) < 0.1) & (gt > 0)
+        sign = rng.choice([-1.0, 1.0], size=int(bad.sum()))
+        depth[bad] *= (1 + sign * rng.uniform(0.01, 0.02, size=int(bad.sum()))).astype(np.float32)
+        write_pfm(tmp_path / "depths" / "depth_est" / f"{v:08d}.pfm", depth)
+        cam = layout.camera(v)
+        ys, xs = np.nonzero(depth > 0)
+        rays = np.linalg.solve(cam.K, np.stack([xs, ys, np.ones_like(xs)]).astype(np.float64))
+        world_T_cam = np.linalg.inv(cam.cam_T_world)
+        raw.append((world_T_cam[:3, :3] @ (rays * depth[ys, xs]) + world_T_cam[:3, 3:]).T)
+    gt = load_dtu_ground_truth(tmp_path, 1)
+    unfiltered = evaluate_scan(np.concatenate(raw).astype(np.float32), gt)
+    fused = fuse_scan(open_inputs(scan, tmp_path / "depths"), FusionConfig(mode="dynamic"))
+    scored = evaluate_scan(fused.xyz, gt)
+    assert scored.acc < 0.7 * unfiltered.acc, (scored.acc, unfiltered.acc)
+    assert scored.overall < unfiltered.overall, (scored.overall, unfiltered.overall)
