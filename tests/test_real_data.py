@@ -25,12 +25,14 @@ SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 DTU = SHARED / "data" / "dtu_scan24"
 MIDDLEBURY = SHARED / "data" / "middlebury_v2_4pairs"
 # View 0 and its three best neighbours in pair.txt: each one's best sources are mostly the others.
+# Fusion reads the cameras mocha mvs wrote at the depth maps' 384x288 (DEPTHS/cams).
 VIEWS = [0, 1, 9, 10]
 
 # Measured with the committed weights (docs/TRAINING.md); a floor a little below, never above.
-MASK_SHARE_FLOOR = 0.0
+MASK_SHARE_FLOOR = 25.0  # measured 28.6 % (2026-12-13, the committed weights); a plane does ~49 %
 # bad-2 (%) the committed stereo weights reach per pair, plus a margin; StereoSGBM is printed beside.
-BAD2_CEILING = {"tsukuba": 100.0, "venus": 100.0, "teddy": 100.0, "cones": 100.0}
+# Measured 2026-12-13: cones 44.1, teddy 74.3, tsukuba 95.5, venus 96.1 (StereoSGBM 11.2, 14.3, 4.0, 1.3).
+BAD2_CEILING = {"tsukuba": 99.0, "venus": 99.0, "teddy": 78.0, "cones": 48.0}
 
 
 @pytest.fixture(scope="module")
@@ -52,8 +54,11 @@ def dtu_run(tmp_path_factory):
     assert main(["mvs", "--weights", "mvs-tiny-synth", "--scan-dir", str(scan), "--out", str(depth),
                  "--views", "4", "--max-size", "400", "--threads", "2", "--no-progress"]) == 0
     ply = root / "fused.ply"
-    assert main(["fuse", "--scan-dir", str(scan), "--depth-dir", str(depth), "--out", str(ply),
-                 "--rescale-cams", "pixel-center", "--threads", "2", "--quiet"]) == 0
+    # Four views leave each reference at most three sources, too few for the dynamic levels; and the
+    # tiny model's confidence is not calibrated on real images (median ~0.17), so the check is purely
+    # geometric: 1 px and 1 % depth agreement with at least 2 sources.
+    assert main(["fuse", "--scan-dir", str(scan), "--depth-dir", str(depth), "--out", str(ply), "--mode", "normal",
+                 "--min-views", "2", "--no-confidence", "--threads", "2", "--quiet"]) == 0
     return scan, depth, ply
 
 
@@ -80,12 +85,29 @@ def test_dtu_scan24_fused_points_project_inside_the_other_views_masks(dtu_run):
     cams = [read_cam(DTU / "quarter" / "cams" / f"{v:08d}_cam.txt") for v in others]
     masks = [read_mask(DTU / "quarter" / "masks" / f"{v:08d}.png") for v in others]
     share = mask_share(xyz, cams, masks)
+    # Context for the figure: a fronto-parallel plane at the median fused depth of view 0, every pixel.
+    cam0 = read_cam(DTU / "quarter" / "cams" / f"{VIEWS[0]:08d}_cam.txt")
+    z = float(np.median((xyz @ cam0.cam_T_world[:3, :3].T + cam0.cam_T_world[:3, 3])[:, 2]))
+    plane = _plane_points(cam0, z, 300, 400)
+    base = mask_share(plane, cams, masks)
     print(f"\nDTU scan24 (quarter, views {VIEWS}, mvs-tiny-synth): {len(xyz)} fused points; "
           f"{share['points_inside_all']:.1f} % inside the masks of all {len(others)} other views that see them, "
-          f"{share['projections_inside']:.1f} % of projections inside")
+          f"{share['projections_inside']:.1f} % of projections inside (a plane at {z:.0f} mm through view "
+          f"{VIEWS[0]}: {base['points_inside_all']:.1f} %, {base['projections_inside']:.1f} %)")
     assert len(xyz) > 1000
     assert share["points_seen"] == len(xyz)
     assert share["points_inside_all"] >= MASK_SHARE_FLOOR
+
+
+def _plane_points(cam, z: float, height: int, width: int) -> np.ndarray:
+    """World points of every 4th pixel of ``cam`` at camera depth ``z`` (N x 3)."""
+    import torch
+
+    from mocha_core.geometry import backproject, invert_pose, transform_points
+
+    d = torch.full((1, 1, height, width), z, dtype=torch.float64)
+    p = backproject(d, torch.as_tensor(cam.K)[None]).reshape(1, 3, -1)[:, :, ::4]
+    return transform_points(invert_pose(torch.as_tensor(cam.cam_T_world)[None]), p)[0].T.numpy()
 
 
 def test_middlebury_v2_bad2_per_pair_beside_stereosgbm():
