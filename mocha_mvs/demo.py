@@ -160,7 +160,7 @@ def mask_share(xyz: np.ndarray, cameras: list, masks: list[np.ndarray]) -> dict[
 
 def run_mvs_demo(out: str | os.PathLike, weights: str = "mvs-tiny-synth", size: tuple[int, int] = (160, 128),
                  views: int = 10, src_views: int = 5, seed: int = DEMO_SEED, iters: int | None = None,
-                 threads: int | None = None, conf_thresh: float = 0.3,
+                 threads: int | None = None, conf_thresh: float = 0.0,
                  say: Callable[[str], None] = print) -> MVSDemoResult:
     """Synthetic scan -> depth maps -> fused cloud -> DTU evaluation, writing everything under ``out``.
 
@@ -173,7 +173,8 @@ def run_mvs_demo(out: str | os.PathLike, weights: str = "mvs-tiny-synth", size: 
         seed: ``mocha synth`` seed of the scene (the default is held out from training).
         iters: update iterations (default: the checkpoint's).
         threads: torch CPU threads (default: torch's choice).
-        conf_thresh: fusion keeps pixels with confidence above this (``mocha fuse --conf-thresh``).
+        conf_thresh: fusion keeps pixels with confidence above this (``mocha fuse --conf-thresh``); 0 by
+            default because the bundled tiny model's confidence is not calibrated (median ~0.18).
         say: where progress lines go.
     """
     import torch

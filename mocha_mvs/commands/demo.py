@@ -25,8 +25,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--views", type=int, default=10, help="MVS demo: cameras to render, each a reference view (10)")
     p.add_argument("--src-views", type=int, default=5, help="MVS demo: views per depth map (5)")
     p.add_argument("--seed", type=int, default=None, help="MVS demo: scene seed (default: the held-out 9001)")
-    p.add_argument("--conf-thresh", type=float, default=0.3,
-                   help="MVS demo: fusion keeps pixels with confidence above this (0.3, as mocha fuse)")
+    p.add_argument("--conf-thresh", type=float, default=0.0,
+                   help="MVS demo: fusion keeps pixels with confidence above this (default 0: the tiny model's "
+                        "confidence is not calibrated, median ~0.18, so fusion relies on geometric consistency; "
+                        "mocha fuse's own default is 0.3)")
     p.add_argument("--iters", type=int, default=None, help="update iterations (default: the checkpoint's)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
 
