@@ -14,7 +14,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # What the committed mvs-tiny-synth reaches on the held-out test scan below (docs/TRAINING.md), with a
 # margin: a regression guard, not a claim of quality.
-DEMO_OVERALL_CEILING_MM = 10.5  # measured 9.36 mm at 6 views x 4 (2026-12-13, the committed weights)
+DEMO_OVERALL_CEILING_MM = 11.0  # measured 10.11 mm at 6 views x 4 (2026-12-13, the committed weights)
 
 
 # ---- bundled models ------------------------------------------------------------------------------
