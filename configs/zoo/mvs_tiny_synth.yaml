@@ -2,7 +2,9 @@
 # MoCha-MVS (configs/mvs/tiny_cpu.yaml: small backbone, MCA + MCCV + ConvLSTM, REMP off) trained by
 # `mocha train` on `mocha synth` scans. The exact commands are in tools/train_zoo.sh:
 #   mocha synth runs/zoo/synth_mvs --scans 6 --size 160x128 --views 16 --seed 101
-#   mocha train --config configs/zoo/mvs_tiny_synth.yaml
+#   mocha train --config configs/zoo/mvs_tiny_synth.yaml            (phase 1, 300 steps)
+# then phase 2 (120 steps from phase 1, lr 5e-4, seed 10; its best validation, step 60, is the bundled
+# file); the overrides are in tools/train_zoo.sh and the resolved config is embedded in the weights.
 # Held out: the demo renders its scan with another seed (`mocha demo`, seed 9001), never trained on.
 head: mocha_mvs
 model_config: ../mvs/tiny_cpu.yaml

@@ -2,7 +2,9 @@
 # CPU MoCha-Stereo (configs/stereo/tiny_cpu.yaml, REMP off) trained by `mocha train` on `mocha synth
 # --stereo` pairs. The exact commands are in tools/train_zoo.sh:
 #   mocha synth runs/zoo/synth_stereo --scans 3 --size 320x256 --views 8 --seed 202 --stereo
-#   mocha train --config configs/zoo/stereo_tiny_synth.yaml
+#   mocha train --config configs/zoo/stereo_tiny_synth.yaml         (phase 1, 120 steps)
+# then phase 2 (240 steps from phase 1 on 64x128 crops scaled down to 0.43x, lr 5e-4, seed 10; its best
+# validation, step 160, is the bundled file); overrides in tools/train_zoo.sh, resolved config embedded.
 # Evaluated only on real pairs (skimage's Motorcycle, ../shared/data/middlebury_v2_4pairs), never trained on.
 head: mocha_stereo
 model_config: ../stereo/tiny_cpu.yaml
