@@ -102,21 +102,30 @@ def convert_official(state: dict[str, torch.Tensor], source: str = "<state dict>
     config = StereoConfig(mca_variant=variant, iters=iters)
     with torch.device("meta"):
         reference = MochaStereo(config).state_dict()
+    out = remap_and_validate(state, reference, map_official_key, source, f"MoCha-Stereo {variant}")
+    return config, out
+
+
+def remap_and_validate(state: dict, reference: dict, key_map, source: str, what: str) -> dict[str, torch.Tensor]:
+    """Rename official tensors with ``key_map`` (None = drop on purpose) and check them against ``reference``.
+
+    Every kept key must exist in our model with the same shape, and every tensor of our model must be
+    provided: a converted checkpoint is complete or the conversion fails, naming the first problem.
+    """
     out: dict[str, torch.Tensor] = {}
     for name, tensor in state.items():
         if not isinstance(tensor, torch.Tensor):
             raise MochaFormatError(source, f"entry {name!r} is not a tensor")
-        ours = map_official_key(name)
+        ours = key_map(name)
         if ours is None:
             continue
         if ours not in reference:
-            raise MochaFormatError(source, f"unexpected key {name!r} for MoCha-Stereo {variant}")
+            raise MochaFormatError(source, f"unexpected key {name!r} for {what}")
         if tuple(tensor.shape) != tuple(reference[ours].shape):
             raise MochaFormatError(source, f"{name!r} has shape {tuple(tensor.shape)}, expected "
-                                           f"{tuple(reference[ours].shape)} for MoCha-Stereo {variant}")
+                                           f"{tuple(reference[ours].shape)} for {what}")
         out[ours] = tensor.detach().clone().contiguous()
     missing = [k for k in reference if k not in out]
     if missing:
-        raise MochaFormatError(source, f"missing {len(missing)} tensors for MoCha-Stereo {variant}, e.g. "
-                                       f"{missing[0]!r}")
-    return config, out
+        raise MochaFormatError(source, f"missing {len(missing)} tensors for {what}, e.g. {missing[0]!r}")
+    return out

@@ -17,7 +17,7 @@ import re
 
 import torch
 
-from mocha_mvs.convert import BACKBONE_STAGE, strip_prefix
+from mocha_mvs.convert import BACKBONE_STAGE, remap_and_validate, strip_prefix
 from mocha_mvs.errors import MochaFormatError
 from mocha_mvs.mvs import MochaMVS, MVSConfig
 
@@ -83,20 +83,5 @@ def convert_igev_mvs(state: dict[str, torch.Tensor], source: str = "<state dict>
     config = igev_mvs_config(timm_stem_act, iters)
     with torch.device("meta"):
         reference = MochaMVS(config).state_dict()
-    out: dict[str, torch.Tensor] = {}
-    for name, tensor in state.items():
-        if not isinstance(tensor, torch.Tensor):
-            raise MochaFormatError(source, f"entry {name!r} is not a tensor")
-        ours = map_igev_mvs_key(name)
-        if ours is None:
-            continue
-        if ours not in reference:
-            raise MochaFormatError(source, f"unexpected key {name!r} for IGEV-MVS")
-        if tuple(tensor.shape) != tuple(reference[ours].shape):
-            raise MochaFormatError(source, f"{name!r} has shape {tuple(tensor.shape)}, expected "
-                                           f"{tuple(reference[ours].shape)} for IGEV-MVS")
-        out[ours] = tensor.detach().clone().contiguous()
-    missing = [k for k in reference if k not in out]
-    if missing:
-        raise MochaFormatError(source, f"missing {len(missing)} tensors for IGEV-MVS, e.g. {missing[0]!r}")
+    out = remap_and_validate(state, reference, map_igev_mvs_key, source, "IGEV-MVS")
     return config, out
