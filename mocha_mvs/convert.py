@@ -73,9 +73,13 @@ def detect_variant(state: dict[str, torch.Tensor], source: str = "<state dict>")
                                    f"(V1.1) or {n8}/{n16} (V1.0)")
 
 
-def map_official_key(name: str) -> str | None:
-    """Our name for an official (de-prefixed) key, or None if it is a known dead tensor."""
-    for pattern, _ in DEAD_KEY_PATTERNS:
+def map_feature_key(name: str, dead_patterns, renames) -> str | None:
+    """Our name for an official (de-prefixed) key of an IGEV-style ``Feature`` network.
+
+    Both official codes group their timm backbone as ``feature.block{k}.{j}.{i}``; ``dead_patterns``
+    (regex, why) name tensors dropped on purpose (None), ``renames`` (regex, replacement) the rest.
+    """
+    for pattern, _ in dead_patterns:
         if re.match(pattern, name):
             return None
     m = _BLOCK.match(name)
@@ -84,10 +88,15 @@ def map_official_key(name: str) -> str | None:
         if (k, j) not in BACKBONE_STAGE:
             return f"<unknown backbone block {name}>"
         return f"feature.backbone.blocks.{BACKBONE_STAGE[(k, j)]}.{i}.{rest}"
-    for pattern, repl in _RENAMES:
+    for pattern, repl in renames:
         if re.match(pattern, name):
             return re.sub(pattern, repl, name, count=1)
     return name
+
+
+def map_official_key(name: str) -> str | None:
+    """Our name for an official MoCha-Stereo (de-prefixed) key, or None if it is a known dead tensor."""
+    return map_feature_key(name, DEAD_KEY_PATTERNS, _RENAMES)
 
 
 def convert_official(state: dict[str, torch.Tensor], source: str = "<state dict>", iters: int = 16):

@@ -13,11 +13,9 @@ the caller states it (``timm_stem_act``) and it is recorded in the converted che
 
 from __future__ import annotations
 
-import re
-
 import torch
 
-from mocha_mvs.convert import BACKBONE_STAGE, remap_and_validate, strip_prefix
+from mocha_mvs.convert import map_feature_key, remap_and_validate, strip_prefix
 from mocha_mvs.errors import MochaFormatError
 from mocha_mvs.mvs import MochaMVS, MVSConfig
 
@@ -38,7 +36,6 @@ _RENAMES: tuple[tuple[str, str], ...] = (
     (r"^spx\.", "init_upsampler.head."),
 )
 
-_BLOCK = re.compile(r"^feature\.block(\d+)\.(\d+)\.(\d+)\.(.*)$")
 
 
 def igev_mvs_config(timm_stem_act: bool = True, iters: int = 32) -> MVSConfig:
@@ -49,19 +46,7 @@ def igev_mvs_config(timm_stem_act: bool = True, iters: int = 32) -> MVSConfig:
 
 def map_igev_mvs_key(name: str) -> str | None:
     """Our name for an official (de-prefixed) key, or None for a known dead tensor."""
-    for pattern, _ in DEAD_KEY_PATTERNS:
-        if re.match(pattern, name):
-            return None
-    m = _BLOCK.match(name)
-    if m:
-        k, j, i, rest = int(m[1]), int(m[2]), m[3], m[4]
-        if (k, j) not in BACKBONE_STAGE:
-            return f"<unknown backbone block {name}>"
-        return f"feature.backbone.blocks.{BACKBONE_STAGE[(k, j)]}.{i}.{rest}"
-    for pattern, repl in _RENAMES:
-        if re.match(pattern, name):
-            return re.sub(pattern, repl, name, count=1)
-    return name
+    return map_feature_key(name, DEAD_KEY_PATTERNS, _RENAMES)
 
 
 def convert_igev_mvs(state: dict[str, torch.Tensor], source: str = "<state dict>", timm_stem_act: bool = True,
