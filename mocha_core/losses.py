@@ -92,13 +92,20 @@ def mvs_sequence_loss(init: torch.Tensor, preds: list[torch.Tensor], gt: torch.T
     check_shape(mask, ("B", 1, "H", "W"), "mask", dims)
     mask = mask.bool()
     loss_init = _masked_mean((init.float() - gt).abs(), mask)
-    loss_seq = init.new_zeros((), dtype=torch.float32)
-    for w, p in zip(sequence_weights(len(preds), gamma), preds, strict=True):
-        check_shape(p, ("B", 1, "H", "W"), "preds[i]", dims)
-        loss_seq = loss_seq + w * _masked_mean((p.float() - gt).abs(), mask)
+    loss_seq = _sequence_l1(preds, gt, mask, gamma, dims)
     loss = loss_init + loss_seq
     return loss, {"loss_init": float(loss_init.detach()), "loss_seq": float(loss_seq.detach()),
                   "n_valid": float(mask.sum())}
+
+
+def _sequence_l1(preds: list[torch.Tensor], gt: torch.Tensor, mask: torch.Tensor, gamma: float,
+                 dims: dict[str, int]) -> torch.Tensor:
+    """Gamma-weighted masked L1 over the iterations' predictions (both heads' sequence term)."""
+    loss = gt.new_zeros((), dtype=torch.float32)
+    for w, p in zip(sequence_weights(len(preds), gamma), preds, strict=True):
+        check_shape(p, ("B", 1, "H", "W"), "preds[i]", dims)
+        loss = loss + w * _masked_mean((p.float() - gt).abs(), mask)
+    return loss
 
 
 def stereo_sequence_loss(init: torch.Tensor, preds: list[torch.Tensor], gt: torch.Tensor, valid: torch.Tensor,
@@ -127,10 +134,7 @@ def stereo_sequence_loss(init: torch.Tensor, preds: list[torch.Tensor], gt: torc
     mask = (valid.float() >= 0.5) & torch.isfinite(gt) & (gt.abs() < max_disp)
     gt = torch.where(mask, gt, torch.zeros_like(gt))
     loss_init = _masked_mean(F.smooth_l1_loss(init.float(), gt, reduction="none"), mask)
-    loss_seq = init.new_zeros((), dtype=torch.float32)
-    for w, p in zip(sequence_weights(len(preds), gamma), preds, strict=True):
-        check_shape(p, ("B", 1, "H", "W"), "preds[i]", dims)
-        loss_seq = loss_seq + w * _masked_mean((p.float() - gt).abs(), mask)
+    loss_seq = _sequence_l1(preds, gt, mask, gamma, dims)
     loss = loss_init + loss_seq
     return loss, {"loss_init": float(loss_init.detach()), "loss_seq": float(loss_seq.detach()),
                   "n_valid": float(mask.sum())}
