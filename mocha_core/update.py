@@ -9,6 +9,12 @@
 * :class:`MultiLevelGRUUpdate`: RAFT-Stereo/IGEV's 3-level ConvGRU (IGEV-MVS uses it).
 
 Level order everywhere: index 0 = 1/4, 1 = 1/8, 2 = 1/16; the update runs 1/16 -> 1/8 -> 1/4.
+
+The gate convolutions that read the same input (the LSTM's four, the GRU's z and r) run as one
+convolution over their stacked weights (``fuse_gates=True``, the default): the same arithmetic per
+output channel, done in one wider GEMM, which is markedly faster on CPU. The parameters keep their
+upstream names, so checkpoints are unchanged; ``fuse_gates=False`` is the plain one-conv-per-gate
+reference that tests compare the fused path with.
 """
 
 from __future__ import annotations
@@ -17,7 +23,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-__all__ = ["pool2x", "interp", "Mogrifier", "ConvLSTMCell", "ConvGRU", "BasicMotionEncoder", "DispHead",
+__all__ = ["pool2x", "interp", "stacked_conv", "Mogrifier", "ConvLSTMCell", "ConvGRU", "BasicMotionEncoder", "DispHead",
            "MultiLevelLSTMUpdate", "MultiLevelGRUUpdate"]
 
 
@@ -29,6 +35,19 @@ def pool2x(x: torch.Tensor) -> torch.Tensor:
 def interp(x: torch.Tensor, dest: torch.Tensor) -> torch.Tensor:
     """Bilinear resize of ``x`` to ``dest``'s H x W with align_corners=True (RAFT-Stereo's choice)."""
     return F.interpolate(x, dest.shape[2:], mode="bilinear", align_corners=True)
+
+
+def stacked_conv(x: torch.Tensor, convs: list[nn.Conv2d]) -> list[torch.Tensor]:
+    """``[conv(x) for conv in convs]`` as one convolution over the stacked weights.
+
+    The convs must agree on everything but their output channels (kernel, padding, stride, input
+    channels). ``x``: ``B x C_in x H x W``; returns one ``B x C_out_k x H' x W'`` tensor per conv.
+    """
+    first = convs[0]
+    weight = torch.cat([c.weight for c in convs])
+    bias = torch.cat([c.bias for c in convs]) if first.bias is not None else None
+    out = F.conv2d(x, weight, bias, first.stride, first.padding, first.dilation)
+    return list(out.split([c.out_channels for c in convs], dim=1))
 
 
 class Mogrifier(nn.Module):
@@ -58,8 +77,10 @@ class ConvLSTMCell(nn.Module):
     was built (``mogrifier=True``) and acts on h only inside the gates; ``c`` is used as given.
     """
 
-    def __init__(self, hidden_dim: int, input_dim: int, kernel_size: int = 3, mogrifier: bool = False):
+    def __init__(self, hidden_dim: int, input_dim: int, kernel_size: int = 3, mogrifier: bool = False,
+                 fuse_gates: bool = True):
         super().__init__()
+        self.fuse_gates = fuse_gates
         ch = hidden_dim + input_dim
         p = kernel_size // 2
         self.conv_it = nn.Conv2d(ch, hidden_dim, kernel_size, padding=p)
@@ -78,19 +99,22 @@ class ConvLSTMCell(nn.Module):
         if self.m is not None:
             x, h = self.m(x, h)
         hx = torch.cat([h, x], dim=1)
-        f = torch.sigmoid(self.conv_ft(hx) + b_f)
-        i = torch.sigmoid(self.conv_it(hx) + b_i)
-        g = torch.tanh(self.conv_c_t(hx) + b_c)
+        convs = [self.conv_ft, self.conv_it, self.conv_c_t, self.conv_ot]
+        pre_f, pre_i, pre_g, pre_o = stacked_conv(hx, convs) if self.fuse_gates else [c_(hx) for c_ in convs]
+        f = torch.sigmoid(pre_f + b_f)
+        i = torch.sigmoid(pre_i + b_i)
+        g = torch.tanh(pre_g + b_c)
         c_new = c * f + i * g
-        o = torch.sigmoid(self.conv_ot(hx) + b_o)
+        o = torch.sigmoid(pre_o + b_o)
         return c_new, o * torch.tanh(c_new)
 
 
 class ConvGRU(nn.Module):
     """ConvGRU with context biases (RAFT-Stereo): ``forward(h, c_z, c_r, c_q, *xs) -> h'``, ``B x hidden x H x W``."""
 
-    def __init__(self, hidden_dim: int, input_dim: int, kernel_size: int = 3):
+    def __init__(self, hidden_dim: int, input_dim: int, kernel_size: int = 3, fuse_gates: bool = True):
         super().__init__()
+        self.fuse_gates = fuse_gates
         ch = hidden_dim + input_dim
         p = kernel_size // 2
         self.convz = nn.Conv2d(ch, hidden_dim, kernel_size, padding=p)
@@ -100,8 +124,10 @@ class ConvGRU(nn.Module):
     def forward(self, h, cz, cr, cq, *xs):
         x = torch.cat(xs, dim=1)
         hx = torch.cat([h, x], dim=1)
-        z = torch.sigmoid(self.convz(hx) + cz)
-        r = torch.sigmoid(self.convr(hx) + cr)
+        convs = [self.convz, self.convr]
+        pre_z, pre_r = stacked_conv(hx, convs) if self.fuse_gates else [c_(hx) for c_ in convs]
+        z = torch.sigmoid(pre_z + cz)
+        r = torch.sigmoid(pre_r + cr)
         q = torch.tanh(self.convq(torch.cat([r * h, x], dim=1)) + cq)
         return (1 - z) * h + z * q
 

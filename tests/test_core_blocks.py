@@ -12,7 +12,7 @@ from mocha_core.hourglass import Hourglass3D
 from mocha_core.lookup import CombinedGeoEncodingVolume, linear_sample_1d
 from mocha_core.motif import MotifChannelAttention, high_pass
 from mocha_core.remp import REMP
-from mocha_core.update import ConvLSTMCell, MultiLevelGRUUpdate, MultiLevelLSTMUpdate
+from mocha_core.update import ConvGRU, ConvLSTMCell, MultiLevelGRUUpdate, MultiLevelLSTMUpdate
 from mocha_core.upsample import context_upsample
 from mocha_core.volumes import GroupCorrelation, build_gwc_volume
 
@@ -132,6 +132,33 @@ def test_lstm_cell_uses_unmogrified_cell_state():
     hx = torch.cat([hm, xm], 1)
     expect = h * torch.sigmoid(cell.conv_ft(hx)) + torch.sigmoid(cell.conv_it(hx)) * torch.tanh(cell.conv_c_t(hx))
     torch.testing.assert_close(c_new, expect)
+
+
+@pytest.mark.parametrize("kind", ["gru", "lstm"])
+def test_stacked_gate_convs_equal_one_conv_per_gate(kind):
+    """The fused gate path (one conv over stacked weights) against the plain conv-per-gate reference,
+    forward and backward, with odd sizes; parameters keep their per-gate names (checkpoints unchanged)."""
+    torch.manual_seed(0)
+    cell = ConvGRU(6, 10) if kind == "gru" else ConvLSTMCell(6, 6, mogrifier=True)
+    n_bias = 3 if kind == "gru" else 4
+    h = torch.randn(2, 6, 7, 9, requires_grad=True)
+    xs = [torch.randn(2, 5, 7, 9), torch.randn(2, 5 if kind == "gru" else 1, 7, 9)]
+    biases = [torch.randn(2, 6, 7, 9) for _ in range(n_bias)]
+    args = (h, *biases, *xs) if kind == "gru" else (h, h, *biases, *xs)
+    outs, grads = {}, {}
+    for fused in (False, True):
+        cell.fuse_gates = fused
+        out = cell(*args)
+        out = torch.cat(out) if isinstance(out, tuple) else out
+        grads[fused] = torch.autograd.grad(out.square().sum(), [h, *cell.parameters()])
+        outs[fused] = out.detach()
+    torch.testing.assert_close(outs[True], outs[False], rtol=1e-6, atol=1e-6)
+    for a, b in zip(grads[True], grads[False]):
+        # Weight gradients are sums over B x H x W whose order differs between the two GEMM shapes:
+        # float32 rounding relative to the gradient's scale, not to each (possibly cancelling) element.
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6 * float(b.abs().max()))
+    names = {n.split(".")[0] for n, _ in cell.named_parameters()}
+    assert names >= ({"convz", "convr", "convq"} if kind == "gru" else {"conv_ft", "conv_it", "conv_c_t", "conv_ot"})
 
 
 def test_gru_update_shapes():

@@ -8,12 +8,15 @@ import re
 import sys
 import time
 
+from mocha_mvs.commands.mvs import add_training_root_arguments
+
 HELP = "fuse depth maps (depth_est/, confidence/) of MVSNet-format scans into point clouds (PLY)"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scan-dir", required=True,
-                   help="scan folder (images/, cams/, pair.txt); with --scans, the folder holding scanN/ folders")
+                   help="scan folder (images/, cams/, pair.txt); with --scans, the folder holding scanN/ folders; "
+                   "or a DTU training root (Rectified/, Cameras/) with --train-scan")
     p.add_argument("--depth-dir", required=True,
                    help="folder with depth_est/{view:08d}.pfm and optional confidence/; with --scans, the folder "
                    "holding scanN/ depth folders")
@@ -29,7 +32,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "igev: IGEV-MVS's per-scan bisection of the dynamic thresholds (for comparability only)")
     p.add_argument("--device", default="cpu", help="torch device: cpu or cuda (default: cpu)")
     p.add_argument("--pair", default=None, help="pair file (default: SCAN/pair.txt)")
-    p.add_argument("--cam-dir", default=None, help="camera folder name (default: cams, else cams_1)")
+    add_training_root_arguments(p)
     p.add_argument("--num-src", type=int, default=None, help="use at most this many ranked sources (default: all)")
     p.add_argument("--conf-thresh", type=float, default=0.3,
                    help="keep pixels with confidence > this (default 0.3, IterMVS/IGEV-MVS's photo_thres; "
@@ -58,6 +61,12 @@ def _jobs(args) -> list[tuple[str, str, str, str]]:
     from mocha_mvs.errors import MochaInputError
     from mocha_mvs.fusion.fuse import official_name
 
+    if args.train_scan is not None:
+        if args.scans:
+            raise MochaInputError("--train-scan fuses one scan of a training root: drop --scans")
+        n = args.train_scan
+        return [(f"scan{n}", args.scan_dir, args.depth_dir,
+                 args.out or os.path.join(args.out_dir, official_name(args.method, n)))]
     if args.scans:
         if not args.out_dir:
             raise MochaInputError("--scans writes one file per scan: give --out-dir, not --out")
@@ -101,7 +110,8 @@ def run(args: argparse.Namespace) -> int:
             continue
         start = time.perf_counter()
         inputs = open_inputs(scan_dir, depth_dir, cam_dir=args.cam_dir, pair_path=args.pair, num_src=args.num_src,
-                             confidence="ignore" if args.no_confidence else "auto", rescale=args.rescale_cams)
+                             confidence="ignore" if args.no_confidence else "auto", rescale=args.rescale_cams,
+                             train_scan=args.train_scan, light=args.light, intrinsics_scale=args.intrinsics_scale)
         if not inputs.use_confidence and config.uses_confidence and not args.no_confidence:
             log(f"{label}: no confidence/ folder in {depth_dir}: fusing without confidence filtering")
         result = fuse_scan(inputs, config, device=args.device, dtype=torch.float64 if args.float64 else torch.float32,

@@ -9,6 +9,11 @@ Writes, per reference view ``v`` (all views of ``pair.txt`` by default):
 * ``OUT/cams/{v:08d}_cam.txt``: the camera at the resolution of the depth map (fusion needs it when the
   images were resized), with the depth range used.
 
+``--scan-dir`` is a test scan folder (``images/``, ``cams/`` or ``cams_1/``, ``pair.txt``) or a DTU
+*training* root with ``--train-scan N`` (``Rectified/scanN_train/`` images at ``--light``, default 3,
+cameras from ``Cameras_1/scanN_train/``, ``Cameras_1/train/``, ``Cameras/train/`` or ``Cameras/``; the
+quarter-resolution training K are scaled by 4: see ``mocha_mvs.io.train_scan``).
+
 Every file is written atomically; a view whose outputs all exist is skipped, so an interrupted run
 resumes where it stopped. Image sizes must be multiples of 32: use the files' size (the default), or
 ``--image-size WxH`` (DTU test set: ``1600x1152``, as IGEV-MVS), or ``--max-size N`` (longest side at
@@ -28,11 +33,11 @@ DIVISOR = 32
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weights", required=True, help="mocha MVS checkpoint (.safetensors; see mocha convert)")
-    p.add_argument("--scan-dir", required=True, help="scan folder with images/, cams/ (or cams_1/) and pair.txt")
+    p.add_argument("--scan-dir", required=True,
+                   help="scan folder with images/, cams/ (or cams_1/) and pair.txt, or a DTU training root "
+                        "(Rectified/, Cameras/) with --train-scan")
+    add_training_root_arguments(p)
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--cam-dir", default=None,
-                   help="camera folder inside the scan (default: cams/ if present, else cams_1/; IGEV-MVS reads "
-                        "cams_1/ on DTU)")
     p.add_argument("--views", type=int, default=5, help="reference + source views per depth map (5)")
     p.add_argument("--iters", type=int, default=None, help="update iterations (default: the checkpoint's, 32)")
     p.add_argument("--ref-views", type=int, nargs="+", default=None, help="only these reference views")
@@ -45,6 +50,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="interval scale for such a line (1.06, the MVSNet/IGEV-MVS DTU test setting)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def add_training_root_arguments(p: argparse.ArgumentParser) -> None:
+    """The options that pick the scan and cameras (shared by ``mocha mvs`` and ``mocha fuse``)."""
+    p.add_argument("--cam-dir", default=None,
+                   help="camera folder inside the scan (default: cams/ if present, else cams_1/; IGEV-MVS reads "
+                        "cams_1/ on DTU); in a training root relative to the root, may contain {scan}")
+    p.add_argument("--train-scan", type=int, default=None, metavar="N",
+                   help="--scan-dir is a DTU training root: run its scan N (Rectified/scanN_train)")
+    p.add_argument("--light", type=int, default=3, help="training root: light index 0..6 (3, all lights on)")
+    p.add_argument("--intrinsics-scale", type=float, default=None,
+                   help="training root: factor from the cam files' K to the images' K (default: 4 for the "
+                        "quarter-resolution Cameras*/train cams, 1 for Cameras/)")
 
 
 def output_paths(out: str, view: int) -> dict[str, str]:
@@ -92,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
     from mocha_mvs.io.cams import CamFile, DepthLine, write_cam
     from mocha_mvs.io.images import image_size, write_image
     from mocha_mvs.io.pfm import write_pfm
-    from mocha_mvs.io.scan import find_scan
+    from mocha_mvs.io.train_scan import open_scan
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -100,13 +118,12 @@ def run(args: argparse.Namespace) -> int:
         raise MochaInputError(f"--iters must be >= 1, got {args.iters}")
     if args.views < 2:
         raise MochaInputError(f"--views must be >= 2 (a reference and a source), got {args.views}")
+    layout = open_scan(args.scan_dir, train_scan=args.train_scan, light=args.light, cam_dir=args.cam_dir,
+                       intrinsics_scale=args.intrinsics_scale)
     model = load_model(args.weights, expect_head="mocha_mvs")
-    dataset = MVSTestDataset([args.scan_dir], num_views=args.views, ref_views=args.ref_views,
+    dataset = MVSTestDataset([layout], num_views=args.views, ref_views=args.ref_views,
                              pixel_center=model.config.k_scaling == "pixel_center", num_depths=args.num_depths,
                              interval_scale=args.interval_scale)
-    if args.cam_dir is not None:
-        # Same views and pairs, other cameras: only the camera folder of the indexed scan changes.
-        dataset.scans = [find_scan(args.scan_dir, cam_dir=args.cam_dir)]
     scan = dataset.scans[0]
     if args.ref_views is not None:
         unknown = sorted(set(args.ref_views) - set(scan.pairs.refs))

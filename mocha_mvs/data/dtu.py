@@ -202,7 +202,9 @@ class MVSTestDataset(torch.utils.data.Dataset):
     """Inference items of MVSNet-format test scans: each reference view with its best sources.
 
     Args:
-        scan_dirs: scan folders (``images/``, ``cams/`` or ``cams_1/``, ``pair.txt``).
+        scan_dirs: scan folders (``images/``, ``cams/`` or ``cams_1/``, ``pair.txt``), or scans already
+            indexed (a :class:`~mocha_mvs.io.scan.ScanLayout`, e.g. one scan of a training root from
+            :func:`mocha_mvs.io.train_scan.find_training_scan`).
         num_views: reference + sources (IGEV-MVS: 5).
         image_size: (W, H) to resize to, or None to keep the files' size (IGEV-MVS DTU: (1600, 1152)).
         pixel_center: K rule on resize; IGEV-MVS scales plainly (False), see docs/CONVENTIONS.md.
@@ -212,7 +214,7 @@ class MVSTestDataset(torch.utils.data.Dataset):
 
     def __init__(self, scan_dirs, num_views: int = 5, image_size: tuple[int, int] | None = None,
                  pixel_center: bool = True, ref_views=None, num_depths: int = 192, interval_scale: float = 1.06):
-        self.scans: list[ScanLayout] = [find_scan(d) for d in scan_dirs]
+        self.scans: list[ScanLayout] = [d if isinstance(d, ScanLayout) else find_scan(d) for d in scan_dirs]
         self.num_views = num_views
         self.image_size = image_size
         self.pixel_center = pixel_center

@@ -19,7 +19,8 @@ from mocha_mvs.errors import MochaFormatError, MochaInputError
 from mocha_mvs.io.cams import read_cam
 from mocha_mvs.io.images import read_image
 from mocha_mvs.io.pfm import read_pfm
-from mocha_mvs.io.scan import ScanLayout, check_image_matches_K, find_scan
+from mocha_mvs.io.scan import ScanLayout, check_image_matches_K
+from mocha_mvs.io.train_scan import open_scan
 
 __all__ = ["RESCALE_CHOICES", "FusionInputs", "open_inputs", "depth_path", "confidence_path", "depth_cam_path"]
 
@@ -191,13 +192,16 @@ class FusionInputs:
 
 def open_inputs(scan_dir: str | os.PathLike, depth_dir: str | os.PathLike, *, cam_dir: str | None = None,
                 pair_path: str | os.PathLike | None = None, num_src: int | None = None,
-                confidence: str = "auto", rescale: str = "no", cache_bytes: int = 1 << 30) -> FusionInputs:
+                confidence: str = "auto", rescale: str = "no", cache_bytes: int = 1 << 30,
+                train_scan: int | None = None, light: int = 3, intrinsics_scale: float | None = None) -> FusionInputs:
     """Index a scan and its depth folder and check that every needed file exists.
 
     Args:
         scan_dir: MVSNet-format scan (images/, cams/ or cams_1/, pair.txt).
         depth_dir: folder with ``depth_est/{view:08d}.pfm`` and optionally ``confidence/``.
         cam_dir, pair_path: as :func:`mocha_mvs.io.scan.find_scan`.
+        train_scan, light, intrinsics_scale: ``scan_dir`` is a DTU training root, fuse its scan
+            ``train_scan`` (see :func:`mocha_mvs.io.train_scan.open_scan`).
         num_src: keep at most this many ranked sources per reference.
         confidence: ``auto`` (use ``confidence/`` if it exists), ``require`` or ``ignore``.
         rescale: one of RESCALE_CHOICES.
@@ -212,7 +216,8 @@ def open_inputs(scan_dir: str | os.PathLike, depth_dir: str | os.PathLike, *, ca
         raise ValueError(f"rescale must be one of {RESCALE_CHOICES}, got {rescale!r}")
     depth_dir = os.fspath(depth_dir)
     # Image sizes are checked against K when each image is read for its colours (one decode per view).
-    layout = find_scan(scan_dir, cam_dir=cam_dir, check_sizes=False, pair_path=pair_path)
+    layout = open_scan(scan_dir, train_scan=train_scan, light=light, cam_dir=cam_dir,
+                       intrinsics_scale=intrinsics_scale, pair_path=pair_path, check_sizes=False)
     if not os.path.isdir(os.path.join(depth_dir, "depth_est")):
         raise MochaInputError(f"{depth_dir}: expected a depth_est/ folder with {{view:08d}}.pfm depth maps")
     pairs = [(r, list(s[:num_src] if num_src else s)) for r, s in zip(layout.pairs.refs, layout.pairs.sources)]

@@ -8,6 +8,7 @@ failure).
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import re
 from dataclasses import dataclass, field
@@ -33,6 +34,8 @@ class ScanLayout:
         cams: view id -> camera file path.
         pairs: the parsed ``pair.txt``.
         cam_dir: the camera folder used (``cams`` or ``cams_1``).
+        intrinsics_scale: the files' K times this is K of the images (4 for the 1/4-resolution K of
+            DTU training roots, see :mod:`mocha_mvs.io.train_scan`; 1 for test scans).
     """
 
     root: str
@@ -40,6 +43,7 @@ class ScanLayout:
     cams: dict[int, str]
     pairs: ViewPairs
     cam_dir: str = "cams"
+    intrinsics_scale: float = 1.0
     _cam_cache: dict[int, CamFile] = field(default_factory=dict, repr=False)
 
     @property
@@ -52,7 +56,13 @@ class ScanLayout:
         if view not in self.cams:
             raise MochaInputError(f"{self.root}: view {view} has no camera file in {self.cam_dir}/")
         if view not in self._cam_cache:
-            self._cam_cache[view] = read_cam(self.cams[view])
+            cam = read_cam(self.cams[view])
+            if self.intrinsics_scale != 1.0:
+                # Plain multiplication: the 1/4-resolution training K were made by plain division.
+                K = cam.K.copy()
+                K[:2] *= self.intrinsics_scale
+                cam = dataclasses.replace(cam, K=K)
+            self._cam_cache[view] = cam
         cam = self._cam_cache[view]
         if expect_depth_line is not None:
             read_cam(self.cams[view], expect_depth_line=expect_depth_line)
