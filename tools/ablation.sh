@@ -1,0 +1,25 @@
+#!/usr/bin/env bash
+# The synthetic MVS ablation of docs/ABLATION.md, exactly as run, from the repo root.
+# Four runs of configs/ablation/mvs_synth.yaml, the same data, steps, schedule and seed; each row adds
+# one MoCha component to the one before. Two runs at a time, one torch thread each (2 cores).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+mkdir -p runs/ablation
+# The bundled MVS model's training scans (deterministic per seed and scan: tools/train_zoo.sh).
+[ -d runs/zoo/synth_mvs ] || mocha synth runs/zoo/synth_mvs --scans 6 --size 160x128 --views 16 --seed 101 --workers 1
+# Held-out evaluation scans: another seed, so other scenes and other rig noise; never trained on.
+[ -d runs/ablation/heldout ] || mocha synth runs/ablation/heldout --scans 3 --size 160x128 --views 16 --seed 7001 --workers 1
+
+CFG=configs/ablation/mvs_synth.yaml
+run() {  # name, overrides...
+  local name=$1; shift
+  mocha train --config "$CFG" out_dir="runs/ablation/$name" "$@" > "runs/ablation/$name.log" 2>&1
+}
+# REMP first: it is the slowest run, so the two workers finish close together.
+( run remp model.mca=true model.camp=true model.remp=true; run mccv model.mca=true model.camp=true ) &
+( run igev; run mca model.mca=true ) &
+wait
+
+# Evaluation of each run's final checkpoint on the held-out scans (depth error, fusion, DTU evaluation).
+python tools/ablation_eval.py --runs runs/ablation --heldout runs/ablation/heldout --names igev mca mccv remp \
+  --out runs/ablation/results
