@@ -18,8 +18,10 @@ run() {  # name, overrides...
 # REMP first: it is the slowest run, so the two workers finish close together.
 ( run remp model.mca=true model.camp=true model.remp=true; run mccv model.mca=true model.camp=true ) &
 ( run igev; run mca model.mca=true ) &
+# The noise floor: the IGEV-MVS-equivalent row again with another seed (run beside the others).
+run igev_seed10 seed=10 &
 wait
 
 # Evaluation of each run's final checkpoint on the held-out scans (depth error, fusion, DTU evaluation).
-python tools/ablation_eval.py --runs runs/ablation --heldout runs/ablation/heldout --names igev mca mccv remp \
+python tools/ablation_eval.py --runs runs/ablation --heldout runs/ablation/heldout --names igev igev_seed10 mca mccv remp \
   --out runs/ablation/results
