@@ -12,6 +12,12 @@ seeded default initialisation for MoCha-MVS. ``--check-chunks`` also runs the eq
 with the whole depth range warped at once (``depth_chunk=64``) and reports the max abs difference of the
 depth maps: the chunked sweep is the same computation (0 expected).
 
+The work is counted too (``torch.utils.flop_counter`` at 320x256 with 1 and 3 iterations, scaled by the
+pixel count, which is exact for these layers at sizes divisible by 32), so each time comes with the
+throughput it implies, beside the throughput of this machine's convolution kernel at the ConvGRU's
+shape (one 3x3, 384 -> 128 convolution at 1/4 of 1600x1152, the layer that dominates): a time target
+that would need more GFLOP/s than the kernel reaches cannot be met with the same arithmetic.
+
 Usage: ``python bench/mvs_speed.py [--sizes 640x512 1600x1152] [--configs igev_mvs mocha_mvs] [--check-chunks]``.
 Note the machine load (``uptime``) with the figures: timings on a shared machine are upper bounds.
 ``cpu s`` is the CPU time of the forward (all threads); half of it is a lower bound of the wall time
@@ -101,6 +107,48 @@ def run_one(config_name: str, size: str, iters: int, threads: int, overrides: li
             "depth_range": [float(depth.min()), float(depth.max())]}
 
 
+def count_gflop(config_name: str, size: str, iters: int) -> float:
+    """Forward work in GFLOP (convolutions, matmuls) at ``size`` with ``iters`` iterations."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from mocha_mvs.data.dtu import MVSTestDataset
+
+    scan = _scan_dir()
+    try:
+        item = MVSTestDataset([scan], num_views=5, image_size=(320, 256), pixel_center=False, ref_views=[23])[0]
+    finally:
+        shutil.rmtree(scan, ignore_errors=True)
+    model = _model(config_name, [])
+    args = (item["images"][None], item["intrinsics"][None], item["cam_T_world"][None],
+            item["depth_min"][None].double(), item["depth_max"][None].double())
+    flops = {}
+    for it in (1, 3):
+        counter = FlopCounterMode(display=False)
+        with torch.inference_mode(), counter:
+            model(*args, iters=it)
+        flops[it] = counter.get_total_flops() / 1e9
+    per_iter = (flops[3] - flops[1]) / 2
+    w, h = (int(v) for v in size.split("x"))
+    return (flops[1] + (iters - 1) * per_iter) * (w * h) / (320 * 256)
+
+
+def conv_gflops(threads: int, repeats: int = 3) -> float:
+    """Throughput of this machine's 3x3, 384 -> 128 convolution at 288x400 (median of ``repeats``)."""
+    import torch
+
+    torch.set_num_threads(threads)
+    x, wt, b = torch.randn(1, 384, 288, 400), torch.randn(128, 384, 3, 3), torch.randn(128)
+    times = []
+    with torch.inference_mode():
+        torch.nn.functional.conv2d(x, wt, b, padding=1)
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            torch.nn.functional.conv2d(x, wt, b, padding=1)
+            times.append(time.perf_counter() - t0)
+    return 2 * 384 * 128 * 9 * 288 * 400 / sorted(times)[len(times) // 2] / 1e9
+
+
 def _spawn(config_name: str, size: str, iters: int, threads: int, overrides: list[str], save: str | None = None):
     cmd = [sys.executable, __file__, "--one", config_name, size, "--iters", str(iters), "--threads", str(threads)]
     for o in overrides:
@@ -128,17 +176,24 @@ def main() -> int:
         print(json.dumps(run_one(a.one[0], a.one[1], a.iters, a.threads, a.override, a.save)))
         return 0
     print(f"uptime: {os.popen('uptime').read().strip()}")
+    peak = conv_gflops(a.threads)
+    official_gflop = count_gflop("igev_mvs", "1600x1152", 32)
+    print(f"this machine's 3x3 384->128 conv at 288x400, {a.threads} threads: {peak:.1f} GFLOP/s; the official "
+          f"{OFFICIAL['time_s']:.0f} s for {official_gflop:.0f} GFLOP (IGEV-MVS, 1600x1152, 32 iterations) implies "
+          f"{official_gflop / OFFICIAL['time_s']:.1f} GFLOP/s, the 0.6x target "
+          f"{official_gflop / (0.6 * OFFICIAL['time_s']):.1f} GFLOP/s")
     print(f"{'config':<10} {'size':>10} {'iters':>5} {'time s':>8} {'cpu s':>8} {'peak GB':>8} {'x time':>7} "
-          f"{'x mem':>6}")
+          f"{'x mem':>6} {'GFLOP':>7} {'GFLOP/s':>7}")
     for size in a.sizes:
         for cfg in a.configs:
+            gflop = count_gflop(cfg, size, a.iters)
             r = _spawn(cfg, size, a.iters, a.threads, [])
             # The baseline is one 1600x1152 depth map with 32 iterations; other settings get no ratio
             # (memory is given a ratio at any iteration count: the peak is in the sweep/hourglass).
             rt = r["time_s"] / OFFICIAL["time_s"] if size == "1600x1152" and a.iters == 32 else float("nan")
             rm = r["peak_gb"] / OFFICIAL["peak_gb"] if size == "1600x1152" else float("nan")
             print(f"{cfg:<10} {size:>10} {a.iters:>5} {r['time_s']:8.1f} {r.get('cpu_s', float('nan')):8.1f} "
-                  f"{r['peak_gb']:8.2f} {rt:7.2f} {rm:6.2f}"
+                  f"{r['peak_gb']:8.2f} {rt:7.2f} {rm:6.2f} {gflop:7.0f} {gflop / r['time_s']:7.1f}"
                   f"   (finite={r['finite']}, depth {r['depth_range'][0]:.1f}..{r['depth_range'][1]:.1f})", flush=True)
     if a.check_chunks:
         import numpy as np
