@@ -3,7 +3,8 @@
 For each run's final checkpoint and each held-out scan: ``mocha mvs`` on every view (5 views per depth
 map, the checkpoint's iterations), depth error against the GT depth, ``mocha fuse`` (dynamic, no
 confidence filter, as ``mocha demo``), and the DTU evaluation against the synthetic STL. Prints a
-markdown table (means over the scans) and writes OUT/results.json with every per-scan figure.
+markdown table (means over the scans) and writes OUT/results.json with every per-scan figure; runs
+already in OUT/results.json are kept (so runs can be evaluated as they finish) unless named again.
 
     python tools/ablation_eval.py --runs runs/ablation --heldout runs/ablation/heldout \\
         --names igev mca mccv remp --out runs/ablation/results
@@ -56,7 +57,8 @@ def main() -> None:
 
     torch.set_num_threads(args.threads)
     scans = sorted(int(p.name[4:]) for p in args.heldout.glob("scan[0-9]*") if (p / "images").is_dir())
-    results: dict[str, dict] = {}
+    previous = args.out / "results.json"
+    results: dict[str, dict] = json.load(open(previous))["runs"] if previous.is_file() else {}
     for name in args.names:
         run = args.runs / name
         weights, step = final_checkpoint(run)
