@@ -97,7 +97,8 @@ def main() -> None:
     print("| run | mca | camp | remp | update | params | val abs err (mm) | depth abs err (mm) | < 2 mm (%) "
           "| < 4 mm (%) | acc (mm) | comp (mm) | overall (mm) | points |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-    for name, r in results.items():
+    order = ["igev", "igev_seed10", "mca", "mccv", "remp"]  # the table's rows, then anything else
+    for name, r in sorted(results.items(), key=lambda kv: order.index(kv[0]) if kv[0] in order else len(order)):
         s, m = r["switches"], r["mean"]
         val = r["validation"].get("abs_err_mm", float("nan"))
         print(f"| {name} | {s['mca']} | {s['camp']} | {s['remp']} | {s['update']} | {r['params'] / 1e6:.2f} M "
