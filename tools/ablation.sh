@@ -24,4 +24,4 @@ wait
 
 # Evaluation of each run's final checkpoint on the held-out scans (depth error, fusion, DTU evaluation).
 python tools/ablation_eval.py --runs runs/ablation --heldout runs/ablation/heldout --names igev igev_seed10 mca mccv remp \
-  --out runs/ablation/results
+  --weights bundled=mvs-tiny-synth --out runs/ablation/results

@@ -41,7 +41,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", required=True, type=Path)
     ap.add_argument("--heldout", required=True, type=Path, help="mocha synth output with the held-out scans")
-    ap.add_argument("--names", nargs="+", required=True)
+    ap.add_argument("--names", nargs="*", default=[], help="run folders under --runs (final checkpoint each)")
+    ap.add_argument("--weights", nargs="*", default=[], metavar="NAME=CHECKPOINT",
+                    help="other checkpoints or bundled names to evaluate the same way (e.g. bundled=mvs-tiny-synth)")
     ap.add_argument("--out", required=True, type=Path)
     ap.add_argument("--views", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
@@ -59,9 +61,11 @@ def main() -> None:
     scans = sorted(int(p.name[4:]) for p in args.heldout.glob("scan[0-9]*") if (p / "images").is_dir())
     previous = args.out / "results.json"
     results: dict[str, dict] = json.load(open(previous))["runs"] if previous.is_file() else {}
-    for name in args.names:
-        run = args.runs / name
-        weights, step = final_checkpoint(run)
+    from mocha_mvs import zoo
+
+    jobs = [(name, *final_checkpoint(args.runs / name), args.runs / name) for name in args.names]
+    jobs += [(n, Path(zoo.resolve(w)), None, None) for n, w in (item.split("=", 1) for item in args.weights)]
+    for name, weights, step, run in jobs:
         model = load_model(weights, expect_head="mocha_mvs")
         params = sum(p.numel() for p in model.parameters())
         cfg = model.config
@@ -88,7 +92,8 @@ def main() -> None:
         mean = {k: float(np.mean([r[k] for r in per_scan])) for k in per_scan[0] if k != "scan"}
         results[name] = {"checkpoint": str(weights), "step": step, "params": params,
                          "switches": {"mca": cfg.mca, "camp": cfg.camp, "remp": cfg.remp, "update": cfg.update},
-                         "validation": last_validation(run).get("val", {}), "mean": mean, "scans": per_scan}
+                         "validation": last_validation(run).get("val", {}) if run else {},
+                         "mean": mean, "scans": per_scan}
 
     os.makedirs(args.out, exist_ok=True)
     with atomic_open(args.out / "results.json", "w") as f:
@@ -97,7 +102,7 @@ def main() -> None:
     print("| run | mca | camp | remp | update | params | val abs err (mm) | depth abs err (mm) | < 2 mm (%) "
           "| < 4 mm (%) | acc (mm) | comp (mm) | overall (mm) | points |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-    order = ["igev", "igev_seed10", "mca", "mccv", "remp"]  # the table's rows, then anything else
+    order = ["igev", "igev_seed10", "mca", "mccv", "remp", "bundled"]  # the table's rows, then anything else
     for name, r in sorted(results.items(), key=lambda kv: order.index(kv[0]) if kv[0] in order else len(order)):
         s, m = r["switches"], r["mean"]
         val = r["validation"].get("abs_err_mm", float("nan"))
