@@ -106,7 +106,7 @@ def main() -> None:
     for name, r in sorted(results.items(), key=lambda kv: order.index(kv[0]) if kv[0] in order else len(order)):
         s, m = r["switches"], r["mean"]
         val = r["validation"].get("abs_err_mm", float("nan"))
-        print(f"| {name} | {s['mca']} | {s['camp']} | {s['remp']} | {s['update']} | {r['params'] / 1e6:.2f} M "
+        print(f"| {name} | {s['mca']} | {s['camp']} | {s['remp']} | {s['update']} | {r['params'] / 1e6:.3f} M "
               f"| {val:.2f} | {m['abs_err_mm']:.2f} | {m['pct_2mm']:.1f} | {m['pct_4mm']:.1f} | {m['acc']:.3f} "
               f"| {m['comp']:.3f} | {m['overall']:.3f} | {m['points']:.0f} |")
 
