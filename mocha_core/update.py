@@ -37,12 +37,15 @@ def interp(x: torch.Tensor, dest: torch.Tensor) -> torch.Tensor:
     return F.interpolate(x, dest.shape[2:], mode="bilinear", align_corners=True)
 
 
-def stacked_conv(x: torch.Tensor, convs: list[nn.Conv2d]) -> list[torch.Tensor]:
-    """``[conv(x) for conv in convs]`` as one convolution over the stacked weights.
+def stacked_conv(x: torch.Tensor, convs: list[nn.Conv2d], fused: bool = True) -> list[torch.Tensor]:
+    """``[conv(x) for conv in convs]``, by default as one convolution over the stacked weights.
 
     The convs must agree on everything but their output channels (kernel, padding, stride, input
     channels). ``x``: ``B x C_in x H x W``; returns one ``B x C_out_k x H' x W'`` tensor per conv.
+    ``fused=False`` runs each conv on its own (the reference).
     """
+    if not fused:
+        return [conv(x) for conv in convs]
     first = convs[0]
     weight = torch.cat([c.weight for c in convs])
     bias = torch.cat([c.bias for c in convs]) if first.bias is not None else None
@@ -99,8 +102,8 @@ class ConvLSTMCell(nn.Module):
         if self.m is not None:
             x, h = self.m(x, h)
         hx = torch.cat([h, x], dim=1)
-        convs = [self.conv_ft, self.conv_it, self.conv_c_t, self.conv_ot]
-        pre_f, pre_i, pre_g, pre_o = stacked_conv(hx, convs) if self.fuse_gates else [c_(hx) for c_ in convs]
+        pre_f, pre_i, pre_g, pre_o = stacked_conv(hx, [self.conv_ft, self.conv_it, self.conv_c_t, self.conv_ot],
+                                                  self.fuse_gates)
         f = torch.sigmoid(pre_f + b_f)
         i = torch.sigmoid(pre_i + b_i)
         g = torch.tanh(pre_g + b_c)
@@ -124,8 +127,7 @@ class ConvGRU(nn.Module):
     def forward(self, h, cz, cr, cq, *xs):
         x = torch.cat(xs, dim=1)
         hx = torch.cat([h, x], dim=1)
-        convs = [self.convz, self.convr]
-        pre_z, pre_r = stacked_conv(hx, convs) if self.fuse_gates else [c_(hx) for c_ in convs]
+        pre_z, pre_r = stacked_conv(hx, [self.convz, self.convr], self.fuse_gates)
         z = torch.sigmoid(pre_z + cz)
         r = torch.sigmoid(pre_r + cr)
         q = torch.tanh(self.convq(torch.cat([r * h, x], dim=1)) + cq)
