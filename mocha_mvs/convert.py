@@ -30,7 +30,9 @@ DEAD_KEY_PATTERNS: tuple[tuple[str, str], ...] = (
                                       "downsample.1 values"),
 )
 
-_RENAMES: tuple[tuple[str, str], ...] = (
+#: Official IGEV-style names -> ours, for the parts both official codes share (MoCha-Stereo and
+#: IGEV-MVS descend from IGEV): backbone stem, matching features, the two upsamplers.
+IGEV_RENAMES: tuple[tuple[str, str], ...] = (
     (r"^feature\.conv_stem\.", "feature.backbone.conv_stem."),
     (r"^feature\.bn1\.", "feature.backbone.bn1."),
     (r"^conv\.", "match.conv."),
@@ -39,6 +41,9 @@ _RENAMES: tuple[tuple[str, str], ...] = (
     (r"^spx_gru\.", "upsampler.head."),
     (r"^spx_2\.", "init_upsampler.conv2x."),
     (r"^spx\.", "init_upsampler.head."),
+)
+
+_RENAMES: tuple[tuple[str, str], ...] = IGEV_RENAMES + (
     (r"^mccv\.sw_(8x|16x)\.", r"mccv.sw.\1."),
     (r"^mccv\.Conv3d_layer_(8x|16x)\.", r"mccv.camp.\1."),
 )

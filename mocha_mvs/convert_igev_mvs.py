@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import torch
 
-from mocha_mvs.convert import map_feature_key, remap_and_validate, strip_prefix
+from mocha_mvs.convert import IGEV_RENAMES, map_feature_key, remap_and_validate, strip_prefix
 from mocha_mvs.errors import MochaFormatError
 from mocha_mvs.mvs import MochaMVS, MVSConfig
 
@@ -23,17 +23,6 @@ __all__ = ["map_igev_mvs_key", "convert_igev_mvs", "DEAD_KEY_PATTERNS", "igev_mv
 
 DEAD_KEY_PATTERNS: tuple[tuple[str, str], ...] = (
     (r"^cost_agg\.conv1_up\.bn\.", "the hourglass's last deconv has bn=False; its BatchNorm is never applied"),
-)
-
-_RENAMES: tuple[tuple[str, str], ...] = (
-    (r"^feature\.conv_stem\.", "feature.backbone.conv_stem."),
-    (r"^feature\.bn1\.", "feature.backbone.bn1."),
-    (r"^conv\.", "match.conv."),
-    (r"^desc\.", "match.desc."),
-    (r"^spx_2_gru\.", "upsampler.conv2x."),
-    (r"^spx_gru\.", "upsampler.head."),
-    (r"^spx_2\.", "init_upsampler.conv2x."),
-    (r"^spx\.", "init_upsampler.head."),
 )
 
 
@@ -46,7 +35,7 @@ def igev_mvs_config(timm_stem_act: bool = True, iters: int = 32) -> MVSConfig:
 
 def map_igev_mvs_key(name: str) -> str | None:
     """Our name for an official (de-prefixed) key, or None for a known dead tensor."""
-    return map_feature_key(name, DEAD_KEY_PATTERNS, _RENAMES)
+    return map_feature_key(name, DEAD_KEY_PATTERNS, IGEV_RENAMES)
 
 
 def convert_igev_mvs(state: dict[str, torch.Tensor], source: str = "<state dict>", timm_stem_act: bool = True,
