@@ -28,6 +28,7 @@ oversubscribed and wall times mostly measure waiting.
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib.util
 import json
 import os
@@ -74,27 +75,32 @@ def _model(config_name: str, overrides: list[str]):
     return model.eval()
 
 
+def _inputs(size: str) -> tuple:
+    """The forward's positional inputs at ``size`` (WxH): view 23 and its 4 best sources."""
+    from mocha_mvs.data.dtu import MVSTestDataset
+
+    w, h = (int(s) for s in size.split("x"))
+    scan = _scan_dir()
+    try:
+        item = MVSTestDataset([scan], num_views=5, image_size=(w, h), pixel_center=False, ref_views=[23])[0]
+    finally:
+        shutil.rmtree(scan, ignore_errors=True)
+    return (item["images"][None], item["intrinsics"][None], item["cam_T_world"][None],
+            item["depth_min"][None].double(), item["depth_max"][None].double())
+
+
 def run_one(config_name: str, size: str, iters: int, threads: int, overrides: list[str], save: str | None) -> dict:
     import numpy as np
     import torch
 
-    from mocha_mvs.data.dtu import MVSTestDataset
-
     torch.set_num_threads(threads)
-    w, h = (int(s) for s in size.split("x"))
-    scan = _scan_dir()
-    try:
-        ds = MVSTestDataset([scan], num_views=5, image_size=(w, h), pixel_center=False, ref_views=[23])
-        item = ds[0]
-    finally:
-        shutil.rmtree(scan, ignore_errors=True)
+    inputs = _inputs(size)
     model = _model(config_name, overrides)
     rss_model = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
     t0 = time.perf_counter()
     c0 = resource.getrusage(resource.RUSAGE_SELF)
     with torch.inference_mode():
-        out = model(item["images"][None], item["intrinsics"][None], item["cam_T_world"][None],
-                    item["depth_min"][None].double(), item["depth_max"][None].double(), iters=iters)
+        out = model(*inputs, iters=iters)
     dt = time.perf_counter() - t0
     c1 = resource.getrusage(resource.RUSAGE_SELF)
     cpu = (c1.ru_utime - c0.ru_utime) + (c1.ru_stime - c0.ru_stime)
@@ -107,30 +113,27 @@ def run_one(config_name: str, size: str, iters: int, threads: int, overrides: li
             "depth_range": [float(depth.min()), float(depth.max())]}
 
 
-def count_gflop(config_name: str, size: str, iters: int) -> float:
-    """Forward work in GFLOP (convolutions, matmuls) at ``size`` with ``iters`` iterations."""
+@functools.cache
+def _work_320x256(config_name: str) -> tuple[float, float]:
+    """(GFLOP with 1 iteration, GFLOP per further iteration) of one forward at 320x256."""
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
-    from mocha_mvs.data.dtu import MVSTestDataset
-
-    scan = _scan_dir()
-    try:
-        item = MVSTestDataset([scan], num_views=5, image_size=(320, 256), pixel_center=False, ref_views=[23])[0]
-    finally:
-        shutil.rmtree(scan, ignore_errors=True)
-    model = _model(config_name, [])
-    args = (item["images"][None], item["intrinsics"][None], item["cam_T_world"][None],
-            item["depth_min"][None].double(), item["depth_max"][None].double())
+    inputs, model = _inputs("320x256"), _model(config_name, [])
     flops = {}
     for it in (1, 3):
         counter = FlopCounterMode(display=False)
         with torch.inference_mode(), counter:
-            model(*args, iters=it)
+            model(*inputs, iters=it)
         flops[it] = counter.get_total_flops() / 1e9
-    per_iter = (flops[3] - flops[1]) / 2
+    return flops[1], (flops[3] - flops[1]) / 2
+
+
+def count_gflop(config_name: str, size: str, iters: int) -> float:
+    """Forward work in GFLOP (convolutions, matmuls) at ``size`` with ``iters`` iterations."""
+    first, per_iter = _work_320x256(config_name)
     w, h = (int(v) for v in size.split("x"))
-    return (flops[1] + (iters - 1) * per_iter) * (w * h) / (320 * 256)
+    return (first + (iters - 1) * per_iter) * (w * h) / (320 * 256)
 
 
 def conv_gflops(threads: int, repeats: int = 3) -> float:
