@@ -48,7 +48,8 @@ class MVSDemoResult:
         acc, comp, overall: DTU accuracy, completeness and their mean (mm).
         n_points: points in the fused cloud.
         depth: per-pixel depth-map errors over all views where both GT and prediction are valid:
-            ``abs_err_mm`` (mean), ``pct_2mm``, ``pct_4mm``, ``coverage`` (% of GT pixels predicted).
+            ``abs_err_mm`` (mean), ``median_err_mm``, ``pct_2mm``, ``pct_4mm``, ``coverage`` (% of GT
+            pixels predicted).
         seconds: wall time per stage (``synth``, ``mvs``, ``fuse``, ``eval``, ``figure``, ``total``).
         files: the main outputs by name.
     """
@@ -113,9 +114,11 @@ def depth_errors(pred: list[np.ndarray], gt: list[np.ndarray]) -> dict[str, floa
         errs.append(np.abs(p[m] - g[m]))
     e = np.concatenate(errs) if errs else np.zeros(0)
     if e.size == 0:
-        return {"abs_err_mm": float("nan"), "pct_2mm": float("nan"), "pct_4mm": float("nan"), "coverage": 0.0}
-    return {"abs_err_mm": float(e.mean()), "pct_2mm": float(100 * np.mean(e < 2)),
-            "pct_4mm": float(100 * np.mean(e < 4)), "coverage": float(100 * e.size / max(n_gt, 1))}
+        return {"abs_err_mm": float("nan"), "median_err_mm": float("nan"), "pct_2mm": float("nan"),
+                "pct_4mm": float("nan"), "coverage": 0.0}
+    return {"abs_err_mm": float(e.mean()), "median_err_mm": float(np.median(e)),
+            "pct_2mm": float(100 * np.mean(e < 2)), "pct_4mm": float(100 * np.mean(e < 4)),
+            "coverage": float(100 * e.size / max(n_gt, 1))}
 
 
 def mask_share(xyz: np.ndarray, cameras: list, masks: list[np.ndarray]) -> dict[str, float]:
@@ -218,8 +221,9 @@ def run_mvs_demo(out: str | os.PathLike, weights: str = "mvs-tiny-synth", size: 
         pred = [read_pfm(mvs_dir / "depth_est" / f"{v:08d}.pfm") for v in ids]
         gt = [read_pfm(data / "Depths_raw" / f"scan{DEMO_SCAN}" / f"depth_map_{v:04d}.pfm") for v in ids]
         depth = depth_errors(pred, gt)
-        say(f"mvs    {seconds['mvs']:6.1f} s  {len(ids)} depth maps ({weights}); vs GT depth: mean |err| "
-            f"{depth['abs_err_mm']:.2f} mm, {depth['pct_2mm']:.1f} % < 2 mm, {depth['pct_4mm']:.1f} % < 4 mm, "
+        say(f"mvs    {seconds['mvs']:6.1f} s  {len(ids)} depth maps ({weights}); vs GT depth: median |err| "
+            f"{depth['median_err_mm']:.2f} mm, mean {depth['abs_err_mm']:.2f} mm, {depth['pct_2mm']:.1f} % < 2 mm, "
+            f"{depth['pct_4mm']:.1f} % < 4 mm, "
             f"{depth['coverage']:.1f} % of GT pixels")
 
         t0 = time.perf_counter()

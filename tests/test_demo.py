@@ -110,6 +110,7 @@ def test_depth_errors_pool_valid_pixels_only():
     pred = np.array([[501.0, 605.0], [550.0, 0.0]])
     e = depth_errors([pred], [gt])
     assert e["abs_err_mm"] == pytest.approx(3.0)
+    assert e["median_err_mm"] == pytest.approx(3.0)
     assert e["pct_2mm"] == pytest.approx(50.0)
     assert e["coverage"] == pytest.approx(100 * 2 / 3)
 

@@ -114,7 +114,7 @@ def test_hard_profile_adds_thin_structures_and_bad_profiles_are_refused():
         axis = np.linalg.svd(v, full_matrices=False)[2][0]
         assert np.linalg.norm(v - np.outer(v @ axis, axis), axis=1).max() <= 2.5 + 1e-9
     default = [ob.name for ob in make_scene(5, "default").objects]
-    assert 4 <= len(default) - 1 <= 6 and not {"rod", "plate", "ring"} & set(default)
+    assert 2 <= len(default) - 1 <= 10 and not {"rod", "plate", "ring"} & set(default)
     with pytest.raises(MochaInputError):
         make_scene(5, "extreme")
 

@@ -14,7 +14,8 @@ With ``depth_dir="Depths_raw/scan{scan}"`` the 1600x1200 maps go through IGEV-MV
 
 Items follow ``mocha_mvs.data.schema`` and are deterministic per (seed, epoch, index): the random
 source views, scene scale and colour jitter of training come from a generator seeded with exactly
-those three numbers, so a resumed run sees the same data.
+those three numbers, so a resumed run sees the same data. A training crop's offset is the generator's
+last draw, so turning crops on leaves every other draw of an item as it was.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ import numpy as np
 import torch
 
 from mocha_mvs.data.schema import validate_item
-from mocha_mvs.data.transforms import color_jitter, igev_depth_resize_crop, resize_with_K, to_float
+from mocha_mvs.data.transforms import color_jitter, crop_with_K, igev_depth_resize_crop, resize_with_K, to_float
 from mocha_mvs.errors import MochaInputError
 from mocha_mvs.io.cams import CamFile, read_cam
 from mocha_mvs.io.images import read_image, read_mask
@@ -34,7 +35,9 @@ from mocha_mvs.io.pairs import read_pair
 from mocha_mvs.io.pfm import read_pfm
 from mocha_mvs.io.scan import ScanLayout, check_image_matches_K, find_scan
 
-__all__ = ["DTUTrainLayout", "DTUTrainDataset", "MVSTestDataset"]
+__all__ = ["DTUTrainLayout", "DTUTrainDataset", "MVSTestDataset", "CROP_MULTIPLE"]
+
+CROP_MULTIPLE = 32  # the MVS head downsamples by up to 32 (as MVSNet's 640x512 crops)
 
 
 @dataclass(frozen=True)
@@ -78,11 +81,16 @@ class DTUTrainDataset(torch.utils.data.Dataset):
         layout: file locations (defaults: MVSNet ``dtu_training``).
         check_files: verify at construction that every file an item can read exists (images of every
             light, cameras, GT depth and masks), so a missing file fails before training, not hours in.
+        crop: (H, W), multiples of 32, or None for full images. With ``robust`` every item is a random
+            crop, at one pixel offset for all its views (drawn last from the item's generator), with each
+            view's K moved by ``crop_intrinsics`` and the GT depth and mask cropped alike; without, the
+            centre crop. The sources keep their own K, so a source may see the crop's scene outside its
+            own crop (as MVSNet/IGEV-MVS training crops).
     """
 
     def __init__(self, root: str | os.PathLike, scans, num_views: int = 5, lights=tuple(range(7)),
                  robust: bool = True, seed: int = 0, layout: DTUTrainLayout | None = None, top_k: int = 10,
-                 check_files: bool = True):
+                 check_files: bool = True, *, crop: tuple[int, int] | None = None):
         self.root = os.fspath(root)
         self.layout = layout or DTUTrainLayout()
         self.num_views = num_views
@@ -112,6 +120,28 @@ class DTUTrainDataset(torch.utils.data.Dataset):
         if check_files:
             self._check_files(pair_path)
         self._cams: dict[str, CamFile] = {}
+        self.crop = self._check_crop(crop)
+
+    def _check_crop(self, crop) -> tuple[int, int] | None:
+        if crop is None:
+            return None
+        try:
+            ch, cw = (int(v) for v in crop)
+        except (TypeError, ValueError):
+            raise MochaInputError(f"crop {crop!r}: expected (H, W), two multiples of {CROP_MULTIPLE}") from None
+        if ch <= 0 or cw <= 0 or ch % CROP_MULTIPLE or cw % CROP_MULTIPLE:
+            raise MochaInputError(f"crop (H, W) = ({ch}, {cw}): height and width must be positive multiples of "
+                                  f"{CROP_MULTIPLE}")
+        if self.metas:
+            scan, light, ref, _ = self.metas[0]
+            self._check_crop_fits(self._path(self.layout.image_file, scan, ref, light), (ch, cw))
+        return ch, cw
+
+    @staticmethod
+    def _check_crop_fits(path: str, crop: tuple[int, int], shape: tuple[int, ...] | None = None) -> None:
+        h, w = (shape or read_image(path).shape)[:2]
+        if crop[0] > h or crop[1] > w:
+            raise MochaInputError(f"crop (H, W) = {crop}: larger than the {w}x{h} image {path}")
 
     def _check_files(self, pair_path: str) -> None:
         sources = self.top_k if self.robust else self.num_views - 1
@@ -181,18 +211,40 @@ class DTUTrainDataset(torch.utils.data.Dataset):
         depth = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32) * scale
         mask = mask & (depth > 0)
         lo, hi = self._camera(scan, ref).depth_range(self.layout.num_depths, self.layout.interval_scale)
-        item = {
+        where = f"scan{scan} view {ref} light {light}"
+        if self.crop is None:
+            return validate_item(self._item(images, Ks, poses, lo, hi, views, depth, mask, scale, scan, light, ref),
+                                 where)
+        # The schema's principal-point test (it catches a K of another resolution) runs on the full image:
+        # a crop away from the centre need not contain the principal point.
+        validate_item(self._item(images, Ks, poses, lo, hi, views, depth, mask, scale, scan, light, ref), where)
+        ch, cw = self.crop
+        self._check_crop_fits(self._path(self.layout.image_file, scan, ref, light), self.crop, (h, w))
+        if self.robust:
+            y0, x0 = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1))
+        else:
+            y0, x0 = (h - ch) // 2, (w - cw) // 2
+        for i in range(len(views)):
+            img, Ks[i] = crop_with_K(images[i].transpose(1, 2, 0), Ks[i], x0, y0, cw, ch)
+            images[i] = img.transpose(2, 0, 1)
+        depth, mask = depth[y0:y0 + ch, x0:x0 + cw], mask[y0:y0 + ch, x0:x0 + cw]
+        item = self._item(images, Ks, poses, lo, hi, views, depth, mask, scale, scan, light, ref)
+        item["meta"].update(crop_x0=x0, crop_y0=y0)
+        return item
+
+    @staticmethod
+    def _item(images, Ks, poses, lo, hi, views, depth, mask, scale, scan, light, ref) -> dict:
+        return {
             "images": torch.from_numpy(np.stack(images)),
             "intrinsics": torch.from_numpy(np.stack(Ks)).float(),
             "cam_T_world": torch.from_numpy(np.stack(poses)).float(),
             "depth_min": torch.tensor(lo * scale, dtype=torch.float32),
             "depth_max": torch.tensor(hi * scale, dtype=torch.float32),
             "view_ids": torch.tensor(views, dtype=torch.int64),
-            "depth": torch.from_numpy(depth)[None],
-            "mask": torch.from_numpy(mask)[None],
+            "depth": torch.from_numpy(np.ascontiguousarray(depth))[None],
+            "mask": torch.from_numpy(np.ascontiguousarray(mask))[None],
             "meta": {"scan": scan, "light": light, "ref": ref},
         }
-        return validate_item(item, where=f"scan{scan} view {ref} light {light}")
 
     def _camera_path(self, scan: int, view: int) -> str:
         return os.path.join(self._path(self.layout.cam_dir, scan, view), f"{view:08d}_cam.txt")

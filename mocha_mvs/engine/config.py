@@ -28,6 +28,8 @@ class DataConfig:
     kind of :data:`mocha_mvs.data.stereo_datasets.STEREO_KINDS`. ``train_scans`` / ``val_scans``:
     DTU scan numbers (empty: the standard splits), synthetic-stereo scans (empty: all) or Middlebury
     scene names. ``val_root``: validation root when it differs from ``root`` (stereo).
+    ``crop`` / ``val_crop`` (MVS): ``[H, W]``, multiples of 32, or empty for full images; training items
+    are random crops (one offset for all views of an item), validation items the centre crop.
     """
 
     kind: str = "dtu"
@@ -45,6 +47,8 @@ class DataConfig:
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     num_workers: int = 4
     val_max_items: int = 0  # 0 = the whole validation set
+    crop: tuple[int, ...] = ()
+    val_crop: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)

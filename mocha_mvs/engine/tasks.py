@@ -108,8 +108,8 @@ class StereoTask(Task):
 
 
 class MVSTask(Task):
-    """MoCha-MVS on DTU-layout data: L1 on normalised inverse depth; validation mean |depth error| (mm)
-    and the share of pixels under 2 mm and 4 mm (the masked GT pixels of each reference view)."""
+    """MoCha-MVS on DTU-layout data: L1 on normalised inverse depth; validation mean and median |depth
+    error| (mm) and the share of pixels under 2 mm and 4 mm (the masked GT pixels of each reference view)."""
 
     head = "mocha_mvs"
     primary_metric = "abs_err_mm"
@@ -141,10 +141,16 @@ class MVSTask(Task):
             raise MochaInputError(f"head 'mocha_mvs' trains on data.kind 'dtu', got {d.kind!r}")
         train_scans = [int(s) for s in d.train_scans] or list(DTU_TRAIN)
         val_scans = [int(s) for s in d.val_scans] or list(DTU_VAL)
+        crops = {}
+        for key in ("crop", "val_crop"):
+            value = tuple(getattr(d, key))
+            if len(value) not in (0, 2):
+                raise MochaInputError(f"data.{key}: expected [] (full images) or [H, W], got {list(value)}")
+            crops[key] = value or None
         train = DTUTrainDataset(d.root, train_scans, num_views=d.num_views, lights=d.lights, robust=d.robust,
-                                seed=self.cfg.seed, layout=d.layout)
+                                seed=self.cfg.seed, layout=d.layout, crop=crops["crop"])
         val = DTUTrainDataset(d.val_root or d.root, val_scans, num_views=d.num_views, lights=d.val_lights,
-                              robust=False, seed=self.cfg.seed, layout=d.layout)
+                              robust=False, seed=self.cfg.seed, layout=d.layout, crop=crops["val_crop"])
         return train, val
 
     def _forward(self, model, b: dict, iters: int, test_mode: bool) -> Any:
@@ -161,20 +167,21 @@ class MVSTask(Task):
 
     @torch.no_grad()
     def validate(self, model, loader, device, autocast) -> dict[str, float]:
-        err_sum, n, under2, under4 = 0.0, 0, 0, 0
+        errors = []
         for batch in loader:
             b = _to(batch, device)
             with autocast():
                 out = self._forward(model, b, self.cfg.val_iters, test_mode=True)
             depth = out["depth"]
-            err = (depth.float() - b["depth"]).abs()[b["mask"]]
-            err_sum += float(err.sum())
-            n += err.numel()
-            under2 += int((err < 2.0).sum())
-            under4 += int((err < 4.0).sum())
+            errors.append((depth.float() - b["depth"]).abs()[b["mask"]].cpu())
+        err = torch.cat(errors) if errors else torch.zeros(0)
+        n = err.numel()
         if n == 0:
-            return {"abs_err_mm": math.nan, "pct_2mm": math.nan, "pct_4mm": math.nan, "n_valid": 0.0}
-        return {"abs_err_mm": err_sum / n, "pct_2mm": 100.0 * under2 / n, "pct_4mm": 100.0 * under4 / n,
+            return {"abs_err_mm": math.nan, "median_err_mm": math.nan, "pct_2mm": math.nan, "pct_4mm": math.nan,
+                    "n_valid": 0.0}
+        # The issue targets are pixel medians; torch.median takes the lower of the two middle values.
+        return {"abs_err_mm": float(err.double().mean()), "median_err_mm": float(err.double().quantile(0.5)),
+                "pct_2mm": 100.0 * int((err < 2.0).sum()) / n, "pct_4mm": 100.0 * int((err < 4.0).sum()) / n,
                 "n_valid": float(n)}
 
     @staticmethod

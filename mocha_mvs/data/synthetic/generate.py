@@ -4,6 +4,10 @@ Seeds: the rig depends on ``seed`` only (DTU's rig is the same for every scan, a
 shared); the scene of scan N on ``(seed, N)``; sensor noise on ``(seed, N, view)``. The same
 arguments give byte-identical files.
 
+Training-data options (``lights``, ``train_only``, ``baseline_range``) only leave files out or, for
+the baseline, draw from a stream of its own: every file that is written has the bytes a default run
+writes for it.
+
 Depth lines (every choice is in ``docs/SYNTHETIC.md``):
 
 * ``scan{N}/cams/``: ``DEPTH_MIN DEPTH_MAX`` = the scan's GT depth range over all its views, widened by
@@ -35,7 +39,7 @@ from mocha_mvs.data.synthetic.evalgt import (
     sample_surface,
 )
 from mocha_mvs.data.synthetic.matfile import write_mat
-from mocha_mvs.data.synthetic.render import LIGHTS, TEST_LIGHT, Renderer
+from mocha_mvs.data.synthetic.render import LIGHTS, NUM_LIGHTS, TEST_LIGHT, Renderer
 from mocha_mvs.data.synthetic.rig import Rig, make_rig
 from mocha_mvs.data.synthetic.scene import (
     GROUND_HALF_MM,
@@ -55,7 +59,7 @@ from mocha_mvs.io.pfm import write_pfm
 from mocha_mvs.io.ply import write_ply
 
 __all__ = ["ScanSummary", "DEPTH_MARGIN_MM", "STEREO_BASELINE_MM", "NUM_SOURCES", "dataset_rig", "write_rig_files",
-           "generate_scan", "generate_dataset", "workspace_depth_range"]
+           "generate_scan", "generate_dataset", "workspace_depth_range", "stereo_baseline"]
 
 DEPTH_MARGIN_MM = 10.0
 WORKSPACE_STEP_MM = 5.0
@@ -75,11 +79,14 @@ class ScanSummary:
         size: (W, H) of the images.
         num_views: views written.
         gt_depth_range: (min, max) GT depth over all views (mm).
-        test_depth_range: the ``DEPTH_MIN DEPTH_MAX`` of ``scan{N}/cams/``.
-        stl_points: points in ``stl{N:03d}_total.ply``.
+        test_depth_range: the ``DEPTH_MIN DEPTH_MAX`` of ``scan{N}/cams/``; None with ``train_only``.
+        stl_points: points in ``stl{N:03d}_total.ply``; 0 with ``train_only``.
         objects: shape names (the ground first).
         stereo: whether the stereo layout was written.
         seconds: wall time.
+        lights: the lights written under ``Rectified/``.
+        train_only: whether the test and evaluation layouts were skipped.
+        baselines: the stereo baseline of each view (mm), empty without ``stereo``.
     """
 
     scan: int
@@ -87,11 +94,14 @@ class ScanSummary:
     size: tuple[int, int]
     num_views: int
     gt_depth_range: tuple[float, float]
-    test_depth_range: tuple[float, float]
+    test_depth_range: tuple[float, float] | None
     stl_points: int
     objects: list[str] = field(default_factory=list)
     stereo: bool = False
     seconds: float = 0.0
+    lights: tuple[int, ...] = tuple(range(NUM_LIGHTS))
+    train_only: bool = False
+    baselines: list[float] = field(default_factory=list)
 
 
 def _check_size(size: tuple[int, int]) -> tuple[int, int]:
@@ -100,6 +110,39 @@ def _check_size(size: tuple[int, int]) -> tuple[int, int]:
         raise MochaInputError(f"--size {w}x{h}: width and height must be multiples of {L.TRAIN_DEPTH_DOWNSCALE} "
                               f"and at least {MIN_SIZE} (the training depth maps are 1/{L.TRAIN_DEPTH_DOWNSCALE} size)")
     return w, h
+
+
+def _check_lights(lights) -> tuple[int, ...]:
+    given = list(lights)
+    ok = bool(given) and all(isinstance(v, (int, np.integer)) and 0 <= v < NUM_LIGHTS for v in given)
+    if not ok or len(set(given)) != len(given):
+        raise MochaInputError(f"--lights {' '.join(str(v) for v in given)}: expected distinct light indices "
+                              f"0..{NUM_LIGHTS - 1}")
+    return tuple(sorted(int(v) for v in given))
+
+
+def _check_baseline_range(baseline_range) -> tuple[float, float]:
+    try:
+        lo, hi = (float(v) for v in baseline_range)
+    except (TypeError, ValueError):
+        raise MochaInputError(f"--baseline-range {baseline_range!r}: expected two numbers LO HI (mm)") from None
+    if not (0 < lo <= hi < np.inf):
+        raise MochaInputError(f"--baseline-range {lo:g} {hi:g}: expected 0 < LO <= HI (mm)")
+    return lo, hi
+
+
+def stereo_baseline(seed: int, scan_id: int, view: int, baseline_range: tuple[float, float]) -> float:
+    """The baseline (mm) of view ``view``'s stereo pair: log-uniform in ``baseline_range``.
+
+    Drawn from its own stream ``(seed, scan, view, 2)`` so that the right image's noise stream
+    ``(seed, scan, view, 1)`` is the same for every range; LO == HI returns LO exactly (no draw), so the
+    default range gives the bytes of a fixed baseline.
+    """
+    lo, hi = baseline_range
+    if lo == hi:
+        return float(lo)
+    u = np.random.default_rng([seed, scan_id, view, 2]).uniform(np.log(lo), np.log(hi))
+    return float(np.clip(np.exp(u), lo, hi))  # exp(log(hi)) may round just above hi
 
 
 def dataset_rig(size: tuple[int, int], num_views: int = 49, seed: int = 0) -> Rig:
@@ -177,11 +220,10 @@ def _right_camera(cam_T_world: np.ndarray, baseline: float) -> np.ndarray:
 
 
 def _write_stereo(root, scan_id: int, v: int, renderer: Renderer, rig: Rig, T: np.ndarray, left: np.ndarray,
-                  depth: np.ndarray, rng: np.random.Generator) -> None:
+                  depth: np.ndarray, rng: np.random.Generator, baseline: float) -> None:
     w, h = rig.size
-    right_img, right_depth = renderer.render(rig.K, _right_camera(T, STEREO_BASELINE_MM), w, h,
-                                             (LIGHTS[TEST_LIGHT],), rng)
-    fb = rig.K[0, 0] * STEREO_BASELINE_MM
+    right_img, right_depth = renderer.render(rig.K, _right_camera(T, baseline), w, h, (LIGHTS[TEST_LIGHT],), rng)
+    fb = rig.K[0, 0] * baseline
     disp0 = np.where(depth > 0, fb / np.where(depth > 0, depth, 1.0), 0.0).astype(np.float32)
     disp1 = np.where(right_depth > 0, fb / np.where(right_depth > 0, right_depth, 1.0), 0.0).astype(np.float32)
     d = L.stereo_dir(root, scan_id, v)
@@ -189,12 +231,14 @@ def _write_stereo(root, scan_id: int, v: int, renderer: Renderer, rig: Rig, T: n
     write_image(d / "im1.png", right_img[0])
     write_pfm(d / "disp0GT.pfm", disp0)
     write_pfm(d / "disp1GT.pfm", disp1)
-    _write_calib(d / "calib.txt", rig.K, w, h, STEREO_BASELINE_MM, float(max(disp0.max(), disp1.max())))
+    _write_calib(d / "calib.txt", rig.K, w, h, baseline, float(max(disp0.max(), disp1.max())))
 
 
 def generate_scan(out_root: str | os.PathLike, scan_id: int, size: tuple[int, int] = (400, 300),
                   num_views: int = 49, seed: int = 0, stereo: bool = False, profile: str = "default",
-                  write_rig: bool = True, workers: int = 2) -> ScanSummary:
+                  write_rig: bool = True, workers: int = 2, *, lights=tuple(range(NUM_LIGHTS)),
+                  train_only: bool = False,
+                  baseline_range: tuple[float, float] = (STEREO_BASELINE_MM, STEREO_BASELINE_MM)) -> ScanSummary:
     """Render scan ``scan_id`` and write it in every layout (see ``layouts.py``).
 
     Args:
@@ -207,6 +251,12 @@ def generate_scan(out_root: str | os.PathLike, scan_id: int, size: tuple[int, in
         profile: ``default`` or ``hard`` scenes.
         write_rig: (re)write the shared ``Cameras/`` folder.
         workers: threads rendering views in parallel (the output does not depend on it).
+        lights: the light indices (0..6) written under ``Rectified/``; the test and stereo layouts use
+            light 3 whether or not it is among them.
+        train_only: write only the training layout (and the stereo one with ``stereo``): no
+            ``scan{N}/``, ``Points/``, ``ObsMask/``, and no STL sampling.
+        baseline_range: (LO, HI) mm; each view's stereo pair draws its baseline log-uniformly in it
+            (:func:`stereo_baseline`). The default is the fixed ``STEREO_BASELINE_MM``.
 
     Returns:
         :class:`ScanSummary`.
@@ -214,6 +264,8 @@ def generate_scan(out_root: str | os.PathLike, scan_id: int, size: tuple[int, in
     start = time.perf_counter()
     if scan_id < 1:
         raise MochaInputError(f"scan ids start at 1 (DTU numbering), got {scan_id}")
+    lights = _check_lights(lights)
+    baseline_range = _check_baseline_range(baseline_range)
     w, h = _check_size(size)
     root = os.fspath(out_root)
     rig = dataset_rig((w, h), num_views, seed)
@@ -226,14 +278,19 @@ def generate_scan(out_root: str | os.PathLike, scan_id: int, size: tuple[int, in
     K_small = scale_intrinsics(rig.K, s, s)
     ws, hs = w // L.TRAIN_DEPTH_DOWNSCALE, h // L.TRAIN_DEPTH_DOWNSCALE
     depths = np.zeros((len(rig), h, w), dtype=np.float32)
+    baselines = [stereo_baseline(seed, scan_id, v, baseline_range) for v in range(len(rig))] if stereo else []
 
     def one_view(v: int) -> None:
         T = rig.cam_T_world[v]
+        # All 7 lights are always rendered: their sensor noise comes from one stream in light order, so
+        # rendering a subset would shift the draws and change the bytes of the lights that are written.
+        # The cost of a light is shading only (one shared ray cast); PNG encoding and disk are saved.
         images, depth = renderer.render(rig.K, T, w, h, LIGHTS, np.random.default_rng([seed, scan_id, v]))
         depths[v] = depth
-        for light, img in enumerate(images):
-            write_image(L.rect_path(root, scan_id, v, light), img)
-        write_image(L.test_image_path(root, scan_id, v), images[TEST_LIGHT])
+        for light in lights:
+            write_image(L.rect_path(root, scan_id, v, light), images[light])
+        if not train_only:
+            write_image(L.test_image_path(root, scan_id, v), images[TEST_LIGHT])
         write_pfm(L.depth_raw_path(root, scan_id, v), depth)
         write_image(L.depth_raw_visual_path(root, scan_id, v), _mask_png(depth))
         small = renderer.depth_map(K_small, T, ws, hs)
@@ -241,7 +298,7 @@ def generate_scan(out_root: str | os.PathLike, scan_id: int, size: tuple[int, in
         write_image(L.depth_visual_path(root, scan_id, v), _mask_png(small))
         if stereo:
             _write_stereo(root, scan_id, v, renderer, rig, T, images[TEST_LIGHT], depth,
-                          np.random.default_rng([seed, scan_id, v, 1]))
+                          np.random.default_rng([seed, scan_id, v, 1]), baselines[v])
 
     # Views are independent (own noise stream, own files), so threads give the same bytes in any order;
     # ray casting, torch and most numpy work release the GIL.
@@ -251,6 +308,12 @@ def generate_scan(out_root: str | os.PathLike, scan_id: int, size: tuple[int, in
     if valid.size == 0:
         raise MochaInputError(f"scan {scan_id}: no view sees the scene")
     gt_lo, gt_hi = float(valid.min()), float(valid.max())
+    summary = ScanSummary(scan=scan_id, root=root, size=(w, h), num_views=len(rig), gt_depth_range=(gt_lo, gt_hi),
+                          test_depth_range=None, stl_points=0, objects=[ob.name for ob in scene.objects],
+                          stereo=stereo, lights=lights, train_only=train_only, baselines=baselines)
+    if train_only:
+        summary.seconds = time.perf_counter() - start
+        return summary
     lo, hi = float(np.floor(gt_lo - DEPTH_MARGIN_MM)), float(np.ceil(gt_hi + DEPTH_MARGIN_MM))
     for v, T in enumerate(rig.cam_T_world):
         write_cam(L.test_cam_path(root, scan_id, v),
@@ -279,20 +342,24 @@ def generate_scan(out_root: str | os.PathLike, scan_id: int, size: tuple[int, in
                         for v, T in enumerate(rig.cam_T_world)])
     write_pair(L.test_pair_path(root, scan_id),
                select_views(view_selection_scores(rig.centers, sparse, visible), NUM_SOURCES))
-    return ScanSummary(scan=scan_id, root=root, size=(w, h), num_views=len(rig), gt_depth_range=(gt_lo, gt_hi),
-                       test_depth_range=(lo, hi), stl_points=int(len(stl)),
-                       objects=[ob.name for ob in scene.objects], stereo=stereo,
-                       seconds=time.perf_counter() - start)
+    summary.test_depth_range = (lo, hi)
+    summary.stl_points = int(len(stl))
+    summary.seconds = time.perf_counter() - start
+    return summary
 
 
 def generate_dataset(out_root: str | os.PathLike, num_scans: int, size: tuple[int, int] = (400, 300),
                      num_views: int = 49, seed: int = 0, stereo: bool = False,
-                     profile: str = "default", workers: int = 2) -> list[ScanSummary]:
-    """Scans 1..num_scans under one root, sharing ``Cameras/``."""
+                     profile: str = "default", workers: int = 2, *, lights=tuple(range(NUM_LIGHTS)),
+                     train_only: bool = False,
+                     baseline_range: tuple[float, float] = (STEREO_BASELINE_MM, STEREO_BASELINE_MM),
+                     ) -> list[ScanSummary]:
+    """Scans 1..num_scans under one root, sharing ``Cameras/`` (options as :func:`generate_scan`)."""
     if num_scans < 1:
         raise MochaInputError(f"--scans must be at least 1, got {num_scans}")
     out = []
     for k, scan in enumerate(range(1, num_scans + 1)):
         out.append(generate_scan(out_root, scan, size, num_views, seed, stereo, profile, write_rig=(k == 0),
-                                 workers=workers))
+                                 workers=workers, lights=lights, train_only=train_only,
+                                 baseline_range=baseline_range))
     return out

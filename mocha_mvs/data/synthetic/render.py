@@ -9,11 +9,17 @@ view and the specular part moves with the camera, as on DTU's shiny objects), no
 (one shadow ray per lamp would cost 7x the rays), then an exposure gain, a 1/2.2 gamma, Gaussian
 sensor noise and 8-bit quantisation. Silhouette and depth-discontinuity pixels are supersampled
 2x2 (about 5 % of the pixels), so object boundaries are anti-aliased as in a downscaled photograph
-while the GT depth stays the pixel-centre value.
+while the GT depth stays the pixel-centre value. The albedo (``textures.py``) gets the hit points,
+their footprints and their normals (for the triplanar photo projection).
 
 Lights (DTU has 7 settings; index 3 has all lamps on and is the one the test set uses):
 0 left lamp, 1 right lamp, 2 top lamp, 3 all four lamps, 4 left + top, 5 right + low, 6 low lamp
-alone (dim); exposures differ by up to ~2x between settings.
+alone (dim); exposures differ by up to ~2x between settings. :data:`LIGHTS` holds the nominal
+setups; each scan (the ``seed`` of :class:`Renderer`) varies them, deterministically, so a network
+does not learn one fixed shading: every lamp direction is tilted by up to ``LAMP_JITTER_DEG`` (and
+kept above the table), every lamp's intensity scaled by 0.6-1.4, the ambient level by 0.6-1.5, the
+exposure of the whole scan by 0.5-1.6 (log-uniform) and that of each setting by another 0.85-1.15.
+The lamps are the same in all 7 settings of a scan (physical lamps switched on and off).
 """
 
 from __future__ import annotations
@@ -26,7 +32,8 @@ import open3d as o3d
 from mocha_mvs.data.synthetic.scene import Scene
 from mocha_mvs.data.synthetic.textures import NoiseField, albedo
 
-__all__ = ["LightSetup", "LIGHTS", "NUM_LIGHTS", "TEST_LIGHT", "Hits", "Renderer"]
+__all__ = ["LightSetup", "LIGHTS", "NUM_LIGHTS", "TEST_LIGHT", "Hits", "Renderer", "LightJitter",
+           "LAMP_JITTER_DEG", "MIN_LAMP_ELEVATION"]
 
 
 def _unit(v) -> np.ndarray:
@@ -54,7 +61,7 @@ class LightSetup:
     exposure: float
 
     def directions(self) -> np.ndarray:
-        """K x 3 unit vectors towards the lamps."""
+        """K x 3 unit vectors towards the nominal lamps (each :class:`Renderer` tilts them for its scan)."""
         return np.stack([_LAMPS[name] for name in self.lamps])
 
 
@@ -73,6 +80,55 @@ BACKGROUND = 0.004  # linear radiance of the backdrop (DTU's is nearly black)
 SENSOR_NOISE = 1.0 / 255.0
 SUBSAMPLE_OFFSETS = ((-0.25, -0.25), (0.25, -0.25), (-0.25, 0.25), (0.25, 0.25))
 EDGE_DEPTH_JUMP = 0.02  # relative depth step between 4-neighbours that counts as an occlusion edge
+LAMP_JITTER_DEG = 30.0
+MIN_LAMP_ELEVATION = 0.2  # sin of the lowest lamp elevation: a jittered lamp stays above the table
+
+
+@dataclass(frozen=True, eq=False)
+class LightJitter:
+    """One scan's variation of the nominal :data:`LIGHTS` (drawn by :meth:`LightJitter.draw`).
+
+    Attributes:
+        directions: lamp name -> unit vector towards the (tilted) lamp, scene frame.
+        gains: lamp name -> intensity factor.
+        ambient: ambient factor.
+        exposure: exposure factor of the whole scan.
+        slot_exposure: NUM_LIGHTS exposure factors, one per setting of :data:`LIGHTS`.
+    """
+
+    directions: dict[str, np.ndarray]
+    gains: dict[str, float]
+    ambient: float
+    exposure: float
+    slot_exposure: tuple[float, ...]
+
+    @staticmethod
+    def draw(seed: int) -> LightJitter:
+        """The variation of scan ``seed`` (a stream of its own: the noise lattice uses the same seed)."""
+        rng = np.random.default_rng([seed, 0x11647])
+        directions, gains = {}, {}
+        for name in sorted(_LAMPS):
+            d = _LAMPS[name]
+            axis = np.cross(d, _unit(rng.normal(size=3)))
+            axis = axis / max(float(np.linalg.norm(axis)), 1e-9)
+            ang = np.radians(rng.uniform(0.0, LAMP_JITTER_DEG))
+            # Rodrigues with axis _|_ d: d rotates by ang towards axis x d.
+            t = _unit(d * np.cos(ang) + np.cross(axis, d) * np.sin(ang))
+            if t[2] < MIN_LAMP_ELEVATION:  # lower it onto the lowest allowed elevation, same azimuth
+                h = t[:2] / max(float(np.linalg.norm(t[:2])), 1e-9) * np.sqrt(1.0 - MIN_LAMP_ELEVATION**2)
+                t = np.array([h[0], h[1], MIN_LAMP_ELEVATION])
+            directions[name] = t
+            gains[name] = float(rng.uniform(0.6, 1.4))
+        ambient = float(rng.uniform(0.6, 1.5))
+        exposure = float(np.exp(rng.uniform(np.log(0.5), np.log(1.6))))
+        slot = tuple(float(v) for v in rng.uniform(0.85, 1.15, size=NUM_LIGHTS))
+        return LightJitter(directions=directions, gains=gains, ambient=ambient, exposure=exposure,
+                           slot_exposure=slot)
+
+    def exposure_of(self, light: LightSetup) -> float:
+        """The exposure gain of ``light`` in this scan (settings not in :data:`LIGHTS` get the scan factor only)."""
+        slot = self.slot_exposure[LIGHTS.index(light)] if light in LIGHTS else 1.0
+        return light.exposure * self.exposure * slot
 
 
 @dataclass
@@ -97,11 +153,16 @@ class Hits:
 
 
 class Renderer:
-    """Casts rays into one :class:`Scene`; reusable for any camera and image size."""
+    """Casts rays into one :class:`Scene`; reusable for any camera and image size.
+
+    ``seed`` (the generator passes the scan's scene seed) selects the noise lattice and this scan's
+    lighting variation, :attr:`lights` (a :class:`LightJitter`).
+    """
 
     def __init__(self, scene: Scene, seed: int = 0):
         self.scene = scene
         self.noise = NoiseField(seed)
+        self.lights = LightJitter.draw(seed)
         self._rc = o3d.t.geometry.RaycastingScene()
         gids = []
         for ob in scene.objects:
@@ -182,14 +243,15 @@ class Renderer:
         Returns:
             L x N x 3 float32.
         """
+        jit = self.lights
         names = sorted({name for light in lights for name in light.lamps})
-        dirs = np.stack([_LAMPS[name] for name in names])  # J x 3
+        dirs = np.stack([jit.directions[name] for name in names])  # J x 3
         # Each setup is a weighted sum of the same J lamps: shade each lamp once, mix per setup.
         weights = np.zeros((len(lights), len(names)))
         for li, light in enumerate(lights):
             for name, inten in zip(light.lamps, light.intensities, strict=True):
-                weights[li, names.index(name)] = inten
-        ambient = np.array([light.ambient for light in lights], dtype=np.float32)
+                weights[li, names.index(name)] = inten * jit.gains[name]
+        ambient = np.array([light.ambient * jit.ambient for light in lights], dtype=np.float32)
         n = len(hits.depth)
         alb = np.zeros((n, 3), dtype=np.float32)
         ks = np.zeros(n, dtype=np.float32)
@@ -198,7 +260,7 @@ class Renderer:
         for k in np.unique(hits.obj[hits.obj >= 0]):
             sel = np.flatnonzero(hits.obj == k)
             mat = self.scene.objects[k].material
-            alb[sel] = albedo(mat, self.noise, hits.points[sel], hits.footprint[sel])
+            alb[sel] = albedo(mat, self.noise, hits.points[sel], hits.footprint[sel], normals=hits.normals[sel])
             if mat.ks > 0:
                 half = hits.to_camera[sel][:, None, :] + dirs[None, :, :]  # M x J x 3
                 half /= np.linalg.norm(half, axis=2, keepdims=True)
@@ -247,7 +309,7 @@ class Renderer:
             rad[:, idx] = acc / len(SUBSAMPLE_OFFSETS)
         images = []
         for li, light in enumerate(lights):
-            val = np.clip(rad[li] * np.float32(light.exposure), 0.0, None) ** np.float32(1.0 / 2.2)
+            val = np.clip(rad[li] * np.float32(self.lights.exposure_of(light)), 0.0, None) ** np.float32(1.0 / 2.2)
             val += rng.standard_normal(size=val.shape, dtype=np.float32) * np.float32(SENSOR_NOISE)
             img = np.round(np.clip(val, 0.0, 1.0) * 255.0).astype(np.uint8)
             images.append(img.reshape(height, width, 3))

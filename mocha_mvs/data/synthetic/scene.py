@@ -9,8 +9,14 @@ World frame: ``WORLD_T_SCENE`` is a fixed rigid transform chosen so the world fr
 DTU's (cameras near the origin, the object about 650 mm away along +z, a table normal that is not an
 axis), so code that assumes z-up or an axis-aligned ground is caught.
 
-Profiles: ``default`` (4-6 mixed objects, a few shiny or weakly textured) and ``hard`` (adds thin
-rods, a thin ring and a thin plate, and more uniform and shiny surfaces).
+Profiles: ``default`` (2-10 mixed objects, each scaled by its own log-uniform factor 0.5-1.6, so the
+depth range and the amount of occlusion vary from scan to scan; a quarter shiny, about 3 % nearly
+uniform) and ``hard`` (3-4 objects plus thin rods, a thin ring and a thin plate, with 40 % uniform
+and 40 % shiny surfaces). Every object stays inside the workspace (``OBJECT_RADIUS_MM``,
+``MAX_HEIGHT_MM``), which the rig's depth range is computed from.
+
+The table is always densely textured: a photograph (half of the scans) or a procedural pattern
+with strong detail, never large flat patches (see ``textures.py``).
 """
 
 from __future__ import annotations
@@ -33,6 +39,10 @@ SCAN_HALF_WIDTH_MM = 140.0
 MAX_HEIGHT_MM = 150.0
 TARGET_SCENE = np.array([0.0, 0.0, 40.0])
 SIZE_SCALE = 1.35  # the base sizes below, scaled so the objects fill about half of DTU's field of view
+OBJECT_SCALE_RANGE = (0.5, 1.6)  # per-object factor on SIZE_SCALE, log-uniform
+DEFAULT_COUNT = (2, 10)  # objects of the default profile, inclusive
+GROUND_KINDS = ("photo", "fbm", "marble", "checker")
+GROUND_KIND_P = (0.5, 0.25, 0.125, 0.125)
 SINK_MM = 0.5  # objects sink slightly into the ground so no hairline gap shows under them
 
 
@@ -97,7 +107,8 @@ def _ground(rng: np.random.Generator, seed: int) -> SceneObject:
     h = GROUND_HALF_MM
     verts = np.array([[-h, -h, 0.0], [h, -h, 0.0], [h, h, 0.0], [-h, h, 0.0]])
     faces = np.array([[0, 1, 2], [0, 2, 3]])
-    kind = str(rng.choice(["fbm", "marble", "checker", "spots"], p=[0.35, 0.2, 0.2, 0.25]))
+    # No "spots" (flat patches tens of mm wide) and no "uniform": the table fills most of every image.
+    kind = str(rng.choice(GROUND_KINDS, p=GROUND_KIND_P))
     material = random_material(rng, kind=kind, shiny=False, seed=seed)
     return SceneObject("ground", trimesh.Trimesh(verts, faces, process=False), material, smooth=False)
 
@@ -114,11 +125,14 @@ def _blob(rng: np.random.Generator, radius: float) -> trimesh.Trimesh:
     return m
 
 
-def _shape(rng: np.random.Generator, name: str) -> tuple[trimesh.Trimesh, bool]:
-    """A mesh centred near the origin (before placement) and whether it is smooth-shaded."""
+def _shape(rng: np.random.Generator, name: str, *, scale: float = 1.0) -> tuple[trimesh.Trimesh, bool]:
+    """A mesh centred near the origin (before placement) and whether it is smooth-shaded.
+
+    ``scale`` multiplies ``SIZE_SCALE`` (thin shapes keep their size: their thickness is the point).
+    """
     mesh, smooth = _base_shape(rng, name)
     if name not in _THIN:
-        mesh.apply_scale(SIZE_SCALE)
+        mesh.apply_scale(SIZE_SCALE * scale)
     return mesh, smooth
 
 
@@ -178,15 +192,21 @@ def make_scene(seed: int, profile: str = "default") -> Scene:
     if profile not in PROFILES:
         raise MochaInputError(f"unknown --profile {profile!r}: expected one of {', '.join(PROFILES)}")
     rng = np.random.default_rng([seed, 0x5CE])
-    objects = [_ground(rng, seed * 100)]
+    # Materials draw from a stream of their own, so appearance changes never move the geometry.
+    mat_rng = np.random.default_rng([seed, 0x3A7E])
+    objects = [_ground(mat_rng, seed * 100)]
     hard = profile == "hard"
-    n_solid = int(rng.integers(3, 5)) if hard else int(rng.integers(4, 7))
+    n_solid = int(rng.integers(3, 5)) if hard else int(rng.integers(DEFAULT_COUNT[0], DEFAULT_COUNT[1] + 1))
     names = [str(rng.choice(_SOLID)) for _ in range(n_solid)]
     if hard:
-        names += ["rod", "rod", str(rng.choice(["ring", "plate"])), "plate"]
+        # Thin structures first: they define the profile, and placing them into the still empty disc
+        # means a crowded disc shrinks or drops a solid instead of them.
+        names = ["rod", "rod", str(rng.choice(["ring", "plate"])), "plate"] + names
+    lo, hi = np.log(OBJECT_SCALE_RANGE[0]), np.log(OBJECT_SCALE_RANGE[1])
+    scales = [1.0 if hard else float(np.exp(rng.uniform(lo, hi))) for _ in names]
     placed: list[tuple[np.ndarray, float]] = []
     for k, name in enumerate(names):
-        mesh, smooth = _shape(rng, name)
+        mesh, smooth = _shape(rng, name, scale=scales[k])
         mesh.apply_transform(np.block([[_random_rotation(rng, name), np.zeros((3, 1))], [np.zeros((1, 3)), 1.0]]))
         if mesh.bounds[1, 2] - mesh.bounds[0, 2] > MAX_HEIGHT_MM:
             mesh.apply_scale(MAX_HEIGHT_MM / (mesh.bounds[1, 2] - mesh.bounds[0, 2]))
@@ -212,8 +232,8 @@ def make_scene(seed: int, profile: str = "default") -> Scene:
             continue
         placed.append((pos, footprint))
         mesh.apply_translation([pos[0], pos[1], -mesh.bounds[0, 2] - SINK_MM])
-        shiny = bool(rng.random() < (0.4 if hard else 0.25))
-        kind = "uniform" if (hard and rng.random() < 0.4) else None
-        material = random_material(rng, kind=kind, shiny=shiny, seed=seed * 100 + k + 1)
+        shiny = bool(mat_rng.random() < (0.4 if hard else 0.25))
+        kind = "uniform" if (hard and mat_rng.random() < 0.4) else None
+        material = random_material(mat_rng, kind=kind, shiny=shiny, seed=seed * 100 + k + 1)
         objects.append(SceneObject(name, mesh, material, smooth))
     return Scene(objects=objects, profile=profile)
