@@ -37,7 +37,7 @@ def one(head: str, precision: str, threads: int, steps: int, size: tuple[int, in
     from mocha_mvs.config import load_config
     from mocha_mvs.engine.config import TrainConfig, resolve_model_config_path
     from mocha_mvs.engine.tasks import make_task
-    from mocha_mvs.engine.trainer import freeze_batchnorm
+    from mocha_mvs.engine.trainer import freeze_batchnorm, resolve_freeze_bn
 
     torch.set_num_threads(threads)
     path = os.path.join(REPO, CONFIGS[head])
@@ -68,7 +68,7 @@ def one(head: str, precision: str, threads: int, steps: int, size: tuple[int, in
 
     def step():
         model.train()
-        freeze_batchnorm(model, cfg.freeze_bn)
+        freeze_batchnorm(model, resolve_freeze_bn(cfg))
         if autocast is None:
             loss, _, _ = task.loss(model, batch, torch.device("cpu"))
         else:

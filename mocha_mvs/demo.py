@@ -37,6 +37,9 @@ __all__ = ["DEMO_SEED", "DEMO_SCAN", "MVSDemoResult", "StereoDemoResult", "run_m
 # configs/zoo/*.yaml; mocha synth draws rig noise and scenes from (seed, scan), so seed 9001 is unseen.
 DEMO_SEED = 9001
 DEMO_SCAN = 1
+# DTU's training size, the size mvs-tiny-synth was trained at: at 160x128 one pixel of disparity between
+# neighbouring DTU views is ~12 mm of depth, at 640x512 ~3 mm, so millimetre targets need this size.
+DEMO_SIZE = (640, 512)
 _MARKER = "demo.json"
 
 
@@ -161,7 +164,7 @@ def mask_share(xyz: np.ndarray, cameras: list, masks: list[np.ndarray]) -> dict[
             "points_seen": int(any_seen.sum())}
 
 
-def run_mvs_demo(out: str | os.PathLike, weights: str = "mvs-tiny-synth", size: tuple[int, int] = (160, 128),
+def run_mvs_demo(out: str | os.PathLike, weights: str = "mvs-tiny-synth", size: tuple[int, int] = DEMO_SIZE,
                  views: int = 10, src_views: int = 5, seed: int = DEMO_SEED, iters: int | None = None,
                  threads: int | None = None, conf_thresh: float = 0.0,
                  say: Callable[[str], None] = print) -> MVSDemoResult:

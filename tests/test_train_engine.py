@@ -234,3 +234,35 @@ def _resolved(cfg) -> dict:
     from mocha_mvs.config import config_to_dict
 
     return config_to_dict(cfg)
+
+
+def test_freeze_bn_auto_trains_batchnorm_from_scratch_and_freezes_it_from_weights(synth_root, tmp_path):
+    # Frozen statistics of a fresh network are mean 0 / variance 1 whatever the activations are, so a
+    # from-scratch run with BatchNorm2d frozen trains without normalisation (issue 13's defect).
+    import torch
+
+    from mocha_mvs.checkpoints import save_checkpoint
+    from mocha_mvs.engine.trainer import freeze_batchnorm, prepare
+
+    base = [f"data.root={synth_root}", "progress=false", "tensorboard=false"]
+    scratch = prepare(MVS, [*base, f"out_dir={tmp_path / 'a'}"])
+    assert scratch.cfg.freeze_bn == "none"  # resolved once, into the config checkpoints carry
+    model = scratch.task.build_model()
+    ckpt = tmp_path / "init.safetensors"
+    save_checkpoint(ckpt, model.state_dict(), scratch.task.head, scratch.task.resolved_model_dict())
+    tuned = prepare(MVS, [*base, f"out_dir={tmp_path / 'b'}", f"init_checkpoint={ckpt}"])
+    assert tuned.cfg.freeze_bn == "bn2d"
+    assert prepare(MVS, [*base, f"out_dir={tmp_path / 'c'}", "freeze_bn=all"]).cfg.freeze_bn == "all"
+
+    bn = next(m for m in model.modules() if isinstance(m, torch.nn.BatchNorm2d))
+    item = scratch.train_ds[0]
+    batch = {k: (v[None] if isinstance(v, torch.Tensor) else v) for k, v in item.items()}
+    for mode, changes in (("none", True), ("bn2d", False)):
+        before = bn.running_mean.clone()
+        model.train()
+        freeze_batchnorm(model, mode)
+        with torch.no_grad():
+            scratch.task.loss(model, batch, torch.device("cpu"))
+        assert bool((bn.running_mean != before).any()) is changes, mode
+    with pytest.raises(ValueError, match="auto"):
+        freeze_batchnorm(model, "auto")

@@ -21,7 +21,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="the stereo demo: skimage's Motorcycle pair, bundled stereo model beside StereoSGBM")
     p.add_argument("--weights", default=None,
                    help="bundled model name or checkpoint (default: mvs-tiny-synth, or stereo-tiny-synth)")
-    p.add_argument("--size", default="160x128", help="MVS demo: rendered image size WxH, multiples of 32 (160x128)")
+    p.add_argument("--size", default=None, help="MVS demo: rendered image size WxH, multiples of 32 (default 640x512)")
     p.add_argument("--views", type=int, default=10, help="MVS demo: cameras to render, each a reference view (10)")
     p.add_argument("--src-views", type=int, default=5, help="MVS demo: views per depth map (5)")
     p.add_argument("--seed", type=int, default=None, help="MVS demo: scene seed (default: the held-out 9001)")
@@ -36,7 +36,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import time
 
-    from mocha_mvs.demo import DEMO_SEED, run_mvs_demo, run_stereo_demo
+    from mocha_mvs.demo import DEMO_SEED, DEMO_SIZE, run_mvs_demo, run_stereo_demo
     from mocha_mvs.errors import MochaInputError
 
     t0 = time.perf_counter()
@@ -47,11 +47,11 @@ def run(args: argparse.Namespace) -> int:
               f"({time.perf_counter() - t0:.1f} s in all)")
         return 0
     try:
-        w, h = (int(v) for v in args.size.lower().split("x"))
+        w, h = DEMO_SIZE if args.size is None else (int(v) for v in args.size.lower().split("x"))
     except ValueError:
-        raise MochaInputError(f"--size {args.size!r}: expected WxH, e.g. 160x128") from None
+        raise MochaInputError(f"--size {args.size!r}: expected WxH, e.g. 640x512") from None
     if w % 32 or h % 32 or w < 64 or h < 64:
-        raise MochaInputError(f"--size {args.size}: both sides must be multiples of 32, at least 64")
+        raise MochaInputError(f"--size {w}x{h}: both sides must be multiples of 32, at least 64")
     if not 2 <= args.views <= 49:
         raise MochaInputError(f"--views {args.views}: the DTU-like rig has 2..49 cameras")
     if not 2 <= args.src_views <= args.views:

@@ -74,7 +74,12 @@ class TrainConfig:
     ``precision``: ``mixed`` = bf16 autocast on CPU, fp16 autocast with one persistent GradScaler on
     CUDA; ``fp32`` = none. ``freeze_bn``: ``bn2d`` puts every BatchNorm2d in eval mode (upstream's
     ``freeze_bn``: the backbone and 2-D encoders keep their statistics), ``all`` also the 3-D ones
-    (batch-size independent), ``none`` trains them all. ``sync_bn``: SyncBatchNorm under multi-GPU DDP
+    (batch-size independent), ``none`` trains them all; ``auto`` (default) is ``bn2d`` when the run
+    starts from weights (``init_checkpoint``) and ``none`` from scratch, and is resolved once, into the
+    config that checkpoints carry. Frozen statistics of a freshly initialised network are mean 0 and
+    variance 1 whatever the activations are, so every BatchNorm2d would be a fixed affine map and the
+    2-D networks would train without normalisation (measured: the tiny MVS head then learns matching
+    about half as fast, docs/TRAINING.md). ``sync_bn``: SyncBatchNorm under multi-GPU DDP
     (CUDA only; CPU/gloo DDP keeps per-process statistics). ``steps`` counts optimizer steps;
     ``batch_size`` is per process.
     """
@@ -92,7 +97,7 @@ class TrainConfig:
     loss_gamma: float = 0.9
     max_disp: float = 192.0
     precision: Literal["fp32", "mixed"] = "mixed"
-    freeze_bn: Literal["bn2d", "all", "none"] = "bn2d"
+    freeze_bn: Literal["auto", "bn2d", "all", "none"] = "auto"
     sync_bn: bool = True
     seed: int = 0
     deterministic: bool = False

@@ -41,7 +41,7 @@ from mocha_mvs.engine.distributed import (
 from mocha_mvs.engine.tasks import finite_or_none, make_task
 from mocha_mvs.errors import MochaFormatError, MochaInputError
 
-__all__ = ["train", "prepare", "freeze_batchnorm"]
+__all__ = ["train", "prepare", "freeze_batchnorm", "resolve_freeze_bn"]
 
 # Keys a resumed run may change; everything else must match the checkpoint (architecture, data, optimiser).
 RESUMABLE_OVERRIDES = ("steps", "out_dir", "ckpt_every", "keep_last", "val_every", "log_every", "image_every",
@@ -49,10 +49,19 @@ RESUMABLE_OVERRIDES = ("steps", "out_dir", "ckpt_every", "keep_last", "val_every
                        "data.val_root", "data.val_max_items")
 
 
+def resolve_freeze_bn(cfg: TrainConfig) -> str:
+    """``freeze_bn: auto`` -> ``bn2d`` when starting from weights, ``none`` from scratch (see TrainConfig)."""
+    if cfg.freeze_bn != "auto":
+        return cfg.freeze_bn
+    return "bn2d" if cfg.init_checkpoint else "none"
+
+
 def freeze_batchnorm(model: torch.nn.Module, mode: str) -> None:
     """Put BatchNorm layers in eval mode after ``model.train()``: ``bn2d`` (upstream ``freeze_bn``), ``all``."""
     if mode == "none":
         return
+    if mode not in ("bn2d", "all"):
+        raise ValueError(f"freeze_bn {mode!r}: resolve 'auto' with resolve_freeze_bn first")
     kinds = (torch.nn.BatchNorm2d,) if mode == "bn2d" else (torch.nn.modules.batchnorm._BatchNorm,)
     for m in model.modules():
         if isinstance(m, kinds):
@@ -122,7 +131,8 @@ def prepare(config_path: str | None, overrides: list[str] | None = None, resume:
     task = make_task(cfg, model_cfg_path)
     # The resolved config carries the full head config, so a checkpoint never depends on other files.
     cfg = config_from_dict(TrainConfig, {**config_to_dict(cfg), "model": task.resolved_model_dict(),
-                                         "model_config": ""}, "<resolved config>")
+                                         "model_config": "", "freeze_bn": resolve_freeze_bn(cfg)},
+                           "<resolved config>")
     train_ds, val_ds = task.datasets()
     if len(train_ds) < cfg.batch_size * ctx.world_size:
         raise MochaInputError(f"{cfg.data.root}: {len(train_ds)} training items, fewer than one batch of "
