@@ -25,7 +25,7 @@ train() {  # train CONFIG OUT_DIR [overrides...]: a fresh run, or the resume of 
 
 mvs() {
   # 100 scans of the DTU-like rig at 640x512 (DTU's training size), 12 views, lights 0 3 5, training
-  # layout only (~10 s a scan, 7.8 GB). Scans 1-98 train, 99-100 validate (configs/zoo/mvs_tiny_synth.yaml).
+  # layout only (~10 s a scan, 3.4 GB). Scans 1-98 train, 99-100 validate (configs/zoo/mvs_tiny_synth.yaml).
   [ -f runs/zoo/synth_mvs/Depths_raw/scan100/depth_map_0011.pfm ] ||
     mocha synth runs/zoo/synth_mvs --scans 100 --size 640x512 --views 12 --seed 101 --train-only --lights 0 3 5 \
       --workers 2
