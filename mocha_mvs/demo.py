@@ -265,7 +265,7 @@ def run_mvs_demo(out: str | os.PathLike, weights: str = "mvs-tiny-synth", size: 
                                  ("|error| (GT and prediction valid)", error_to_colour(err, both, 10.0)),
                                  ("|error| < 4 mm (red) of valid pixels",
                                   colourise((err < 4.0).astype(float), 0.0, 1.0, both))],
-                                columns=3, scale=2, footer=footer)
+                                columns=3, scale=max(1, round(320 / size[0])), footer=footer)
         summary = out / "summary.png"
         write_image(summary, figure)
         seconds["figure"] = time.perf_counter() - t0

@@ -14,7 +14,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # What the committed mvs-tiny-synth reaches on the held-out test scan below (docs/TRAINING.md), with a
 # margin: a regression guard, not a claim of quality.
-DEMO_OVERALL_CEILING_MM = 11.0  # measured 10.11 mm at 6 views x 4 (2026-12-13, the committed weights)
+DEMO_OVERALL_CEILING_MM = 3.0  # measured 2.42 mm at 6 views x 4, 640x512 (2026-12-16, the committed weights)
 
 
 # ---- bundled models ------------------------------------------------------------------------------
@@ -158,7 +158,7 @@ def test_mocha_demo_end_to_end(tmp_path, capsys):
     from mocha_mvs.io.ply import read_ply
 
     assert len(read_ply(doc["files"]["fused"]).xyz) == doc["n_points"] > 0
-    assert read_image(doc["files"]["summary"]).shape[1] >= 3 * 2 * 160
+    assert read_image(doc["files"]["summary"]).shape[1] >= 3 * 640  # three 640x512 tiles a row, not upscaled
 
 
 def test_a_previous_demo_folder_is_cleared_for_a_rerun(tmp_path):

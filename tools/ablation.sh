@@ -2,6 +2,9 @@
 # The synthetic MVS ablation of docs/ABLATION.md, exactly as run, from the repo root.
 # Four runs of configs/ablation/mvs_synth.yaml, the same data, steps, schedule and seed; each row adds
 # one MoCha component to the one before. Two runs at a time, one torch thread each (2 cores).
+# As run on 2026-12-13 with the previous synthetic generator (commit d81dc70; the same commands render
+# other images now) and its 160x128 zoo data; the zoo data under runs/zoo/synth_mvs is now the 640x512
+# set of tools/train_zoo.sh, so this script needs its rerun on the new data first (issue 13, item 5).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 mkdir -p runs/ablation
