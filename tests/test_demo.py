@@ -14,7 +14,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # What the committed mvs-tiny-synth reaches on the held-out test scan below (docs/TRAINING.md), with a
 # margin: a regression guard, not a claim of quality.
-DEMO_OVERALL_CEILING_MM = 3.0  # measured 2.42 mm at 6 views x 4, 640x512 (2026-12-16, the committed weights)
+DEMO_OVERALL_CEILING_MM = 2.5  # measured 2.123 mm at 6 views x 4, 640x512 (2026-12-17, the committed weights)
 
 
 # ---- bundled models ------------------------------------------------------------------------------
