@@ -29,7 +29,7 @@ MIDDLEBURY = SHARED / "data" / "middlebury_v2_4pairs"
 VIEWS = [0, 1, 9, 10]
 
 # Measured with the committed weights (docs/TRAINING.md); a floor a little below, never above.
-MASK_SHARE_FLOOR = 84.0  # measured 85.6 % (2026-12-17, the committed weights); the 2026-12-13 model 63.4 %, a plane 48.3 %
+MASK_SHARE_FLOOR = 84.0  # measured 85.6 % (2026-12-17, the committed weights); old model 63.4 %, a plane 48.3 %
 # bad-2 (%) the committed stereo weights reach per pair, plus a margin; StereoSGBM is printed beside.
 # Measured 2026-12-13: cones 44.1, teddy 74.3, tsukuba 95.5, venus 96.1 (StereoSGBM 11.2, 14.3, 4.0, 1.3).
 BAD2_CEILING = {"tsukuba": 99.0, "venus": 99.0, "teddy": 78.0, "cones": 48.0}
