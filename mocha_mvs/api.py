@@ -15,6 +15,7 @@ import torch
 from mocha_mvs.checkpoints import load_state_strict, read_checkpoint
 from mocha_mvs.config import config_from_dict, config_to_dict
 from mocha_mvs.errors import MochaFormatError
+from mocha_mvs.zoo import resolve
 
 __all__ = ["HEADS", "load_model", "save_model"]
 
@@ -47,7 +48,6 @@ def load_model(path: str | os.PathLike, device: str | torch.device = "cpu", expe
         the model in eval mode; ``model.config`` is its resolved config.
     """
     from mocha_mvs.config import apply_overrides
-    from mocha_mvs.zoo import resolve
 
     source = resolve(path)  # a bundled model's name (mocha_mvs.zoo) or a path
     state, head, cfg_dict, _ = read_checkpoint(source)

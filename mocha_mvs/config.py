@@ -7,6 +7,7 @@ Generic: any (nested) dataclass works, so the stereo, MVS and training configs s
   accepted ones; values are checked against the field types (int, float, bool, str, tuples, Literal,
   nested dataclasses, Optional).
 * Override values are parsed as YAML scalars/flow sequences (``a=[1,2]``, ``b=true``), never ``eval``.
+* :func:`resolve_iters`: the update iterations of one call, given or the head config's ``iters``.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import yaml
 
 from mocha_mvs.errors import MochaFormatError, MochaInputError
 
-__all__ = ["load_config", "config_from_dict", "config_to_dict", "apply_overrides"]
+__all__ = ["load_config", "config_from_dict", "config_to_dict", "apply_overrides", "check_iters", "resolve_iters"]
 
 T = TypeVar("T")
 
@@ -156,3 +157,32 @@ def load_config(cls: type[T], path: str | os.PathLike | None = None, overrides: 
                 raise MochaFormatError(p, "not valid YAML", None if line is None else line + 1) from e
         cfg = config_from_dict(cls, data or {}, p)
     return apply_overrides(cls, cfg, overrides)
+
+
+def check_iters(iters: int | None) -> int | None:
+    """``iters`` unchanged: None (the config's) or at least 1; anything else is a user error.
+
+    >>> check_iters(None), check_iters(3)
+    (None, 3)
+    >>> check_iters(0)
+    Traceback (most recent call last):
+    ...
+    mocha_mvs.errors.MochaInputError: --iters must be >= 1, got 0
+    """
+    # The message names the option because every caller passes a user's --iters through.
+    if iters is not None and iters < 1:
+        raise MochaInputError(f"--iters must be >= 1, got {iters}")
+    return iters
+
+
+def resolve_iters(config, iters: int | None = None) -> int:
+    """The update iterations a forward runs: ``iters`` if given (checked), else ``config.iters``.
+
+    ``config`` is a head config (a checkpoint's ``model.config``) or its class (the default of a new
+    config), so each head's default is written once, in its config.
+
+    >>> from types import SimpleNamespace
+    >>> resolve_iters(SimpleNamespace(iters=32)), resolve_iters(SimpleNamespace(iters=32), 4)
+    (32, 4)
+    """
+    return config.iters if check_iters(iters) is None else iters

@@ -13,6 +13,7 @@ import re
 
 import torch
 
+from mocha_mvs.config import resolve_iters
 from mocha_mvs.errors import MochaFormatError
 from mocha_mvs.stereo import MochaStereo, StereoConfig
 
@@ -104,8 +105,8 @@ def map_official_key(name: str) -> str | None:
     return map_feature_key(name, DEAD_KEY_PATTERNS, _RENAMES)
 
 
-def convert_official(state: dict[str, torch.Tensor], source: str = "<state dict>", iters: int = 16):
-    """Convert an official state dict.
+def convert_official(state: dict[str, torch.Tensor], source: str = "<state dict>", iters: int | None = None):
+    """Convert an official state dict; ``iters`` is stored in the config (default: :class:`StereoConfig`'s).
 
     Returns:
         ``(config, state_dict)``: the resolved :class:`StereoConfig` and our state dict, validated
@@ -113,7 +114,7 @@ def convert_official(state: dict[str, torch.Tensor], source: str = "<state dict>
     """
     state = strip_prefix(state)
     variant = detect_variant(state, source)
-    config = StereoConfig(mca_variant=variant, iters=iters)
+    config = StereoConfig(mca_variant=variant, iters=resolve_iters(StereoConfig, iters))
     with torch.device("meta"):
         reference = MochaStereo(config).state_dict()
     out = remap_and_validate(state, reference, map_official_key, source, f"MoCha-Stereo {variant}")

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import torch
 
+from mocha_mvs.config import resolve_iters
 from mocha_mvs.convert import IGEV_RENAMES, map_feature_key, remap_and_validate, strip_prefix
 from mocha_mvs.errors import MochaFormatError
 from mocha_mvs.mvs import MochaMVS, MVSConfig
@@ -27,9 +28,9 @@ DEAD_KEY_PATTERNS: tuple[tuple[str, str], ...] = (
 
 
 
-def igev_mvs_config(timm_stem_act: bool = True, iters: int = 32) -> MVSConfig:
-    """The IGEV-MVS-equivalent configuration (``configs/mvs/igev_mvs.yaml``)."""
-    return MVSConfig(timm_stem_act=timm_stem_act, iters=iters,
+def igev_mvs_config(timm_stem_act: bool = True, iters: int | None = None) -> MVSConfig:
+    """The IGEV-MVS-equivalent configuration (``configs/mvs/igev_mvs.yaml``); ``iters`` default: MVSConfig's."""
+    return MVSConfig(timm_stem_act=timm_stem_act, iters=resolve_iters(MVSConfig, iters),
                      notes="converted from an official IGEV-MVS checkpoint")
 
 
@@ -39,13 +40,13 @@ def map_igev_mvs_key(name: str) -> str | None:
 
 
 def convert_igev_mvs(state: dict[str, torch.Tensor], source: str = "<state dict>", timm_stem_act: bool = True,
-                     iters: int = 32) -> tuple[MVSConfig, dict[str, torch.Tensor]]:
+                     iters: int | None = None) -> tuple[MVSConfig, dict[str, torch.Tensor]]:
     """Convert an official IGEV-MVS state dict.
 
     Args:
         state: official tensors (with or without ``module.``).
         timm_stem_act: the network as built by timm >= 0.6 (True) or 0.5.4 (False).
-        iters: update iterations stored in the config (evaluate_mvs.py's default: 32).
+        iters: update iterations stored in the config (default: :class:`MVSConfig`'s, evaluate_mvs.py's 32).
 
     Returns:
         ``(config, state_dict)``, validated key by key and shape by shape against a model built from

@@ -7,16 +7,13 @@ timing each stage. :func:`run_stereo_demo`: the bundled ``stereo-tiny-synth`` mo
 StereoSGBM on the Middlebury 2014 Motorcycle pair that scikit-image ships (already quarter size,
 741 x 500, with GT disparity), scored on the same pixels.
 
-The stages call the command modules themselves (``mocha_mvs.commands.mvs`` / ``fuse``) with parsed
-arguments, so the demo runs exactly what a user runs by hand; their own output goes to ``OUT/demo.log``.
+The stages call the library under ``mocha mvs`` and ``mocha fuse`` (:func:`mocha_mvs.inference.run_mvs`,
+:func:`mocha_mvs.fusion.fuse.fuse_to_ply`) with those commands' defaults, so the demo runs what a user
+runs by hand; the lines those commands would print go to ``OUT/demo.log``.
 """
 
 from __future__ import annotations
 
-import argparse
-import contextlib
-import importlib
-import io
 import json
 import os
 import shutil
@@ -31,7 +28,7 @@ from mocha_mvs.errors import MochaInputError
 from mocha_mvs.io.atomic import atomic_open
 
 __all__ = ["DEMO_SEED", "DEMO_SCAN", "MVSDemoResult", "StereoDemoResult", "run_mvs_demo", "run_stereo_demo",
-           "depth_errors", "sgbm_disparity", "fill_holes", "mask_share", "run_command"]
+           "depth_errors", "sgbm_disparity", "fill_holes", "mask_share"]
 
 # The held-out scene: the bundled models were trained on seeds 101 (MVS) and 202 (stereo), see
 # configs/zoo/*.yaml; mocha synth draws rig noise and scenes from (seed, scan), so seed 9001 is unseen.
@@ -80,19 +77,6 @@ class StereoDemoResult:
 def _label(weights: str) -> str:
     """A model's name for figures: the bundled name, or the checkpoint's file name."""
     return os.path.basename(os.fspath(weights))
-
-
-def run_command(name: str, argv: list[str], log: io.TextIOBase | None = None) -> None:
-    """Run ``mocha NAME ARGV`` in this process (user errors propagate as :class:`MochaError`)."""
-    module = importlib.import_module(f"mocha_mvs.commands.{name.replace('-', '_')}")
-    parser = argparse.ArgumentParser(prog=f"mocha {name}")
-    module.add_arguments(parser)
-    args = parser.parse_args(argv)
-    sink = log if log is not None else io.StringIO()
-    with contextlib.redirect_stdout(sink):
-        rc = int(module.run(args) or 0)
-    if rc:
-        raise MochaInputError(f"mocha {name} {' '.join(argv)}: exited with status {rc}")
 
 
 def _prepare_out(out: Path, sub: list[str]) -> None:
@@ -189,6 +173,9 @@ def run_mvs_demo(out: str | os.PathLike, weights: str = "mvs-tiny-synth", size: 
     from mocha_mvs.data.synthetic.generate import generate_scan
     from mocha_mvs.evaluation.dtu import evaluate_ply, load_dtu_ground_truth
     from mocha_mvs.evaluation.report import write_error_plys, write_results
+    from mocha_mvs.fusion.config import FusionConfig
+    from mocha_mvs.fusion.fuse import console_log, fuse_to_ply
+    from mocha_mvs.inference import run_mvs
     from mocha_mvs.io.images import read_image, write_image
     from mocha_mvs.io.pfm import read_pfm
 
@@ -214,11 +201,7 @@ def run_mvs_demo(out: str | os.PathLike, weights: str = "mvs-tiny-synth", size: 
             f"objects {', '.join(s.objects[1:])}")
 
         t0 = time.perf_counter()
-        argv = ["--weights", weights_file, "--scan-dir", str(scan_dir), "--out", str(mvs_dir),
-                "--views", str(src_views), "--no-progress"]
-        if iters is not None:
-            argv += ["--iters", str(iters)]
-        run_command("mvs", argv, log)
+        print(run_mvs(weights_file, scan_dir, mvs_dir, views=src_views, iters=iters).summary(), file=log)
         seconds["mvs"] = time.perf_counter() - t0
         ids = sorted(int(p.stem) for p in (mvs_dir / "depth_est").glob("*.pfm"))
         pred = [read_pfm(mvs_dir / "depth_est" / f"{v:08d}.pfm") for v in ids]
@@ -230,8 +213,8 @@ def run_mvs_demo(out: str | os.PathLike, weights: str = "mvs-tiny-synth", size: 
             f"{depth['coverage']:.1f} % of GT pixels")
 
         t0 = time.perf_counter()
-        run_command("fuse", ["--scan-dir", str(scan_dir), "--depth-dir", str(mvs_dir), "--out", str(fused),
-                             "--overwrite", "--conf-thresh", str(conf_thresh)], log)
+        print(fuse_to_ply(scan_dir, mvs_dir, fused, config=FusionConfig(conf_thresh=conf_thresh),
+                          log=console_log(file=log)).summary(), file=log)
         seconds["fuse"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
@@ -329,8 +312,8 @@ def run_stereo_demo(out: str | os.PathLike, weights: str = "stereo-tiny-synth", 
     """
     import torch
 
-    from mocha_mvs import zoo
     from mocha_mvs.evaluation.metrics import stereo_metrics
+    from mocha_mvs.inference import run_stereo
     from mocha_mvs.io.images import write_image
     from mocha_mvs.io.pfm import write_pfm
     from mocha_mvs.viz import colourise, error_to_colour, summary_figure
@@ -350,12 +333,9 @@ def run_stereo_demo(out: str | os.PathLike, weights: str = "stereo-tiny-synth", 
     gt = gt.astype(np.float64)
     valid = np.isfinite(gt) & (gt > 0)
     h, w = gt.shape
-    model = zoo.load_model(weights, expect_head="mocha_stereo")
-    to_t = lambda a: torch.from_numpy(np.ascontiguousarray(a)).permute(2, 0, 1)[None].float()  # noqa: E731
-    t0 = time.perf_counter()
-    with torch.inference_mode():
-        pred = model(to_t(left), to_t(right), iters=iters)[0, 0].numpy()
-    seconds["mocha"] = time.perf_counter() - t0
+    mocha = run_stereo(weights, left, right, iters=iters)
+    pred = mocha.disparity
+    seconds["mocha"] = mocha.seconds
     t0 = time.perf_counter()
     sgbm = sgbm_disparity(left, right, max_disp=int(np.ceil(np.nanmax(np.where(valid, gt, 0)))) + 8)
     seconds["sgbm"] = time.perf_counter() - t0
@@ -383,8 +363,7 @@ def run_stereo_demo(out: str | os.PathLike, weights: str = "stereo-tiny-synth", 
                                 f"bad-2 {m['bad_2.0']:.1f} %; StereoSGBM EPE {sg['epe']:.2f} px, bad-2 "
                                 f"{sg['bad_2.0']:.1f} % (holes filled; density {density:.1f} %)")
     write_image(files["summary"], fig)
-    iters_used = iters or model.config.iters
-    say(f"{weights:18s} EPE {m['epe']:6.2f} px  bad-2 {m['bad_2.0']:5.1f} %  ({iters_used} iterations, "
+    say(f"{weights:18s} EPE {m['epe']:6.2f} px  bad-2 {m['bad_2.0']:5.1f} %  ({mocha.iters} iterations, "
         f"{seconds['mocha']:.1f} s)")
     say(f"{'StereoSGBM':18s} EPE {sg['epe']:6.2f} px  bad-2 {sg['bad_2.0']:5.1f} %  (holes filled; density "
         f"{density:.1f} %, bad-2 on its own pixels {sg['bad_2.0_own_pixels']:.1f} %; {seconds['sgbm']:.1f} s)")

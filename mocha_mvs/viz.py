@@ -1,20 +1,43 @@
 """Colour maps and the one-page summary figure of ``mocha demo`` (OpenCV and numpy only).
 
-The colour map itself is ``mocha_mvs.commands.stereo.disparity_to_colour`` (turbo, non-finite black),
-reused here for depth and error maps so every preview of the project looks the same.
+One colour map, :func:`disparity_to_colour` (turbo, non-finite black), serves disparity, depth,
+confidence and error maps, so every preview of the project looks the same.
+
+>>> disparity_to_colour(np.array([[0.0, 1.0, np.nan]])).shape
+(1, 3, 3)
+>>> disparity_to_colour(np.array([[0.0, 1.0, np.nan]]))[0, 2].tolist()
+[0, 0, 0]
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["colourise", "error_to_colour", "labelled", "summary_figure"]
+__all__ = ["disparity_to_colour", "colourise", "error_to_colour", "labelled", "summary_figure"]
+
+
+def disparity_to_colour(disp, vmin: float | None = None, vmax: float | None = None) -> np.ndarray:
+    """``H x W`` float disparity -> ``H x W x 3`` uint8 RGB (turbo colour map; non-finite pixels black).
+
+    The range is ``[vmin, vmax]``, by default the finite values' minimum and maximum.
+    """
+    import cv2
+
+    d = np.asarray(disp, dtype=np.float64)
+    finite = np.isfinite(d)
+    if not finite.any():
+        return np.zeros((*d.shape, 3), np.uint8)
+    lo = float(np.min(d[finite])) if vmin is None else vmin
+    hi = float(np.max(d[finite])) if vmax is None else vmax
+    scaled = np.zeros_like(d) if hi <= lo else (np.where(finite, d, lo) - lo) / (hi - lo)
+    u8 = np.clip(np.round(scaled * 255.0), 0, 255).astype(np.uint8)
+    rgb = cv2.cvtColor(cv2.applyColorMap(u8, cv2.COLORMAP_TURBO), cv2.COLOR_BGR2RGB)
+    rgb[~finite] = 0
+    return rgb
 
 
 def colourise(values: np.ndarray, vmin: float, vmax: float, valid: np.ndarray | None = None) -> np.ndarray:
     """``H x W`` floats -> ``H x W x 3`` uint8 RGB over ``[vmin, vmax]``; pixels outside ``valid`` black."""
-    from mocha_mvs.commands.stereo import disparity_to_colour
-
     v = np.asarray(values, dtype=np.float64)
     if valid is not None:
         v = np.where(valid, v, np.nan)

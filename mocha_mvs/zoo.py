@@ -1,4 +1,4 @@
-"""Bundled models, found by name: ``load_model("mvs-tiny-synth")``, ``load_model("stereo-tiny-synth")``.
+"""Bundled models, found by name: ``mocha_mvs.api.load_model("mvs-tiny-synth")``, ``load_model("stereo-tiny-synth")``.
 
 The weights ship with the package under ``mocha_mvs/weights/{name}.safetensors`` (package data, each a
 few MB). They are ordinary mocha checkpoints written by ``mocha train`` (the config that trained them
@@ -6,6 +6,14 @@ is embedded and also committed as ``configs/zoo/*.yaml``; the commands are ``too
 training log is summarised in ``docs/TRAINING.md``). They were trained on ``mocha synth`` scenes only,
 so they are small demonstration models, not the published MoCha-Stereo / IGEV-MVS weights (those run
 through ``mocha convert``).
+
+This module maps names to files only; :mod:`mocha_mvs.api` loads them (and depends on this one, not
+the other way round).
+
+>>> model_names()
+['mvs-tiny-synth', 'stereo-tiny-synth']
+>>> resolve("my.safetensors")
+'my.safetensors'
 """
 
 from __future__ import annotations
@@ -16,7 +24,7 @@ from pathlib import Path
 
 from mocha_mvs.errors import MochaInputError
 
-__all__ = ["ZooEntry", "ZOO", "WEIGHTS_DIR", "model_names", "weights_path", "resolve", "load_model"]
+__all__ = ["ZooEntry", "ZOO", "WEIGHTS_DIR", "model_names", "weights_path", "resolve"]
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 
@@ -40,7 +48,7 @@ ZOO: dict[str, ZooEntry] = {
 
 
 def model_names() -> list[str]:
-    """The names :func:`load_model` accepts besides paths."""
+    """The names :func:`mocha_mvs.api.load_model` accepts besides paths."""
     return list(ZOO)
 
 
@@ -64,13 +72,3 @@ def resolve(name_or_path: str | os.PathLike) -> str:
         return os.fspath(weights_path(s))
     return s
 
-
-def load_model(name_or_path: str | os.PathLike, device: str = "cpu", expect_head: str | None = None,
-               overrides: list[str] | None = None):
-    """:func:`mocha_mvs.api.load_model` that also accepts the name of a bundled model."""
-    from mocha_mvs.api import load_model as _load
-
-    s = os.fspath(name_or_path)
-    if expect_head is None and s in ZOO and not os.path.exists(s):
-        expect_head = ZOO[s].head
-    return _load(resolve(s), device=device, expect_head=expect_head, overrides=overrides)

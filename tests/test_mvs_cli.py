@@ -16,9 +16,9 @@ import torch
 
 from mocha_mvs.api import save_model
 from mocha_mvs.cli import main
-from mocha_mvs.commands.mvs import output_paths, target_size
 from mocha_mvs.config import load_config
 from mocha_mvs.errors import MochaInputError
+from mocha_mvs.inference import mvs_output_paths, target_size
 from mocha_mvs.io.cams import read_cam
 from mocha_mvs.io.images import read_image
 from mocha_mvs.io.pfm import read_pfm, write_pfm
@@ -55,7 +55,7 @@ def test_mvs_on_real_dtu_scan24_is_resumable(scan, weights, tmp_path, capsys):
     assert main(argv) == 0
     assert "2 depth maps at 128x96" in capsys.readouterr().out
     for view in (23, 15):
-        paths = output_paths(str(out), view)
+        paths = mvs_output_paths(str(out), view)
         depth = read_pfm(paths["depth"])
         conf = read_pfm(paths["confidence"])
         assert depth.shape == conf.shape == (96, 128)
@@ -69,13 +69,13 @@ def test_mvs_on_real_dtu_scan24_is_resumable(scan, weights, tmp_path, capsys):
         assert read_image(paths["confidence_png"]).shape == (96, 128, 3)
         # The written camera is at the depth map's resolution (400x300 cams scaled to 128x96).
         assert 0 < cam.K[0, 2] < 128 and 0 < cam.K[1, 2] < 96
-    stamp = {v: os.stat(output_paths(str(out), v)["depth"]).st_mtime_ns for v in (23, 15)}
-    os.remove(output_paths(str(out), 15)["confidence_png"])
+    stamp = {v: os.stat(mvs_output_paths(str(out), v)["depth"]).st_mtime_ns for v in (23, 15)}
+    os.remove(mvs_output_paths(str(out), 15)["confidence_png"])
     assert main(argv) == 0
     printed = capsys.readouterr().out
     assert "1 depth maps at 128x96" in printed and "1 already done" in printed
-    assert os.stat(output_paths(str(out), 23)["depth"]).st_mtime_ns == stamp[23]
-    assert os.path.isfile(output_paths(str(out), 15)["confidence_png"])
+    assert os.stat(mvs_output_paths(str(out), 23)["depth"]).st_mtime_ns == stamp[23]
+    assert os.path.isfile(mvs_output_paths(str(out), 15)["confidence_png"])
     assert main(argv) == 0
     assert "0 depth maps" in capsys.readouterr().out
 
@@ -113,8 +113,8 @@ def test_full_size_configs_run_through_mocha_mvs(config, scan, tmp_path, capsys)
     out = tmp_path / "out"
     assert main(["mvs", "--weights", str(weights), "--scan-dir", str(scan), "--out", str(out), "--ref-views", "23",
                  "--image-size", "128x96", "--views", "3", "--no-progress"]) == 0
-    depth = read_pfm(output_paths(str(out), 23)["depth"])
-    conf = read_pfm(output_paths(str(out), 23)["confidence"])
+    depth = read_pfm(mvs_output_paths(str(out), 23)["depth"])
+    conf = read_pfm(mvs_output_paths(str(out), 23)["confidence"])
     assert depth.shape == (96, 128) and np.isfinite(depth).all() and (depth > 0).all()
     assert np.isfinite(conf).all() and ((conf >= 0) & (conf <= 1)).all()
 
@@ -163,8 +163,8 @@ def test_mvs_training_layout_equals_test_layout(layouts, weights, tmp_path, caps
     assert main(["mvs", "--scan-dir", str(test), "--out", str(tmp_path / "a"), *common]) == 0
     assert main(["mvs", "--scan-dir", str(train), "--train-scan", "24", "--out", str(tmp_path / "b"), *common]) == 0
     for key in ("depth", "confidence"):
-        a = read_pfm(output_paths(str(tmp_path / "a"), 23)[key])
-        b = read_pfm(output_paths(str(tmp_path / "b"), 23)[key])
+        a = read_pfm(mvs_output_paths(str(tmp_path / "a"), 23)[key])
+        b = read_pfm(mvs_output_paths(str(tmp_path / "b"), 23)[key])
         assert a.shape == (96, 128) and np.isfinite(a).all()
         np.testing.assert_array_equal(a, b)
 

@@ -52,8 +52,10 @@ def main() -> None:
     import torch
 
     from mocha_mvs.api import load_model
-    from mocha_mvs.demo import depth_errors, run_command
+    from mocha_mvs.demo import depth_errors
     from mocha_mvs.evaluation.dtu import evaluate_ply, load_dtu_ground_truth
+    from mocha_mvs.fusion import FusionConfig, console_log, fuse_to_ply
+    from mocha_mvs.inference import run_mvs
     from mocha_mvs.io.atomic import atomic_open
     from mocha_mvs.io.pfm import read_pfm
 
@@ -74,16 +76,14 @@ def main() -> None:
             scan_dir = args.heldout / f"scan{scan}"
             mvs_dir = args.out / name / f"scan{scan}"
             t0 = time.perf_counter()
-            run_command("mvs", ["--weights", str(weights), "--scan-dir", str(scan_dir), "--out", str(mvs_dir),
-                                "--views", str(args.views), "--no-progress"])
+            run_mvs(model, scan_dir, mvs_dir, views=args.views)
             t_mvs = time.perf_counter() - t0
             ids = sorted(int(p.stem) for p in (mvs_dir / "depth_est").glob("*.pfm"))
             pred = [read_pfm(mvs_dir / "depth_est" / f"{v:08d}.pfm") for v in ids]
             gt = [read_pfm(args.heldout / "Depths_raw" / f"scan{scan}" / f"depth_map_{v:04d}.pfm") for v in ids]
             depth = depth_errors(pred, gt)
             ply = args.out / name / f"mocha{scan:03d}_l3.ply"
-            run_command("fuse", ["--scan-dir", str(scan_dir), "--depth-dir", str(mvs_dir), "--out", str(ply),
-                                 "--overwrite", "--conf-thresh", "0"])
+            fuse_to_ply(scan_dir, mvs_dir, ply, config=FusionConfig(conf_thresh=0.0), log=console_log(quiet=True))
             res = evaluate_ply(ply, load_dtu_ground_truth(args.heldout, scan), seed=0)
             per_scan.append({"scan": scan, **depth, "acc": res.acc, "comp": res.comp, "overall": res.overall,
                              "points": res.n_in, "mvs_s": t_mvs})

@@ -32,11 +32,10 @@ def run(args: argparse.Namespace) -> int:
     if args.source == "igev-mvs":
         from mocha_mvs.convert_igev_mvs import convert_igev_mvs
 
-        config, converted = convert_igev_mvs(state, args.input, timm_stem_act=args.timm == "0.6+",
-                                             iters=32 if args.iters is None else args.iters)
+        config, converted = convert_igev_mvs(state, args.input, timm_stem_act=args.timm == "0.6+", iters=args.iters)
         what = f"IGEV-MVS (timm {args.timm} stem)"
     else:
-        config, converted = convert_official(state, args.input, iters=16 if args.iters is None else args.iters)
+        config, converted = convert_official(state, args.input, iters=args.iters)
         what = f"MoCha-Stereo {config.mca_variant}"
     save_checkpoint(args.output, converted, config.head, config_to_dict(config), source=f"{args.source}:{args.input}")
     n = sum(t.numel() for k, t in converted.items() if not k.endswith("num_batches_tracked"))

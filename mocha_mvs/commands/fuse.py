@@ -5,8 +5,6 @@ from __future__ import annotations
 import argparse
 import os
 import re
-import sys
-import time
 
 from mocha_mvs.commands.mvs import add_training_root_arguments
 
@@ -86,13 +84,10 @@ def _jobs(args) -> list[tuple[str, str, str, str]]:
 
 
 def run(args: argparse.Namespace) -> int:
-    import numpy as np
     import torch
 
     from mocha_mvs.fusion.config import FusionConfig
-    from mocha_mvs.fusion.fuse import fuse_scan
-    from mocha_mvs.fusion.inputs import open_inputs
-    from mocha_mvs.io.ply import write_ply
+    from mocha_mvs.fusion.fuse import console_log, fuse_to_ply
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -100,31 +95,15 @@ def run(args: argparse.Namespace) -> int:
                           min_views=args.min_views, dynamic_t=args.dynamic_t,
                           conf_thresh=None if args.no_confidence else args.conf_thresh, num_src=args.num_src)
 
-    def log(msg: str) -> None:
-        if msg.startswith("warning") or not args.quiet:
-            print(msg, file=sys.stderr if msg.startswith("warning") else sys.stdout)
-
     for label, scan_dir, depth_dir, out in _jobs(args):
         if os.path.exists(out) and not args.overwrite:
             print(f"{label}: {out} exists, skipped (pass --overwrite to fuse again)")
             continue
-        start = time.perf_counter()
-        inputs = open_inputs(scan_dir, depth_dir, cam_dir=args.cam_dir, pair_path=args.pair, num_src=args.num_src,
-                             confidence="ignore" if args.no_confidence else "auto", rescale=args.rescale_cams,
-                             train_scan=args.train_scan, light=args.light, intrinsics_scale=args.intrinsics_scale)
-        if not inputs.use_confidence and config.uses_confidence and not args.no_confidence:
-            log(f"{label}: no confidence/ folder in {depth_dir}: fusing without confidence filtering")
-        result = fuse_scan(inputs, config, device=args.device, dtype=torch.float64 if args.float64 else torch.float32,
-                           log=log)
-        xyz, rgb, normals = result.xyz, result.rgb, None
-        if args.voxel or args.sor or args.normals:
-            from mocha_mvs.fusion.postprocess import postprocess
-
-            centres = np.array([inputs.layout.camera(v).center_world for v in inputs.views])
-            xyz, rgb, normals = postprocess(xyz, rgb, voxel=args.voxel, outlier_neighbors=args.sor,
-                                            outlier_std=args.sor_std, normals=args.normals, camera_centres=centres)
-        write_ply(out, xyz, rgb=rgb, normals=normals)
-        t = "" if result.t is None else f", t = {result.t:.4g}"
-        print(f"{label}: {len(xyz)} points from {len(result.stats)} reference views (mode {config.mode}{t}) "
-              f"in {time.perf_counter() - start:.1f} s -> {out}")
+        fused = fuse_to_ply(scan_dir, depth_dir, out, config=config, cam_dir=args.cam_dir, pair_path=args.pair,
+                            rescale=args.rescale_cams, train_scan=args.train_scan, light=args.light,
+                            intrinsics_scale=args.intrinsics_scale, device=args.device,
+                            dtype=torch.float64 if args.float64 else torch.float32, voxel=args.voxel,
+                            outlier_neighbors=args.sor, outlier_std=args.sor_std, normals=args.normals,
+                            label=label, log=console_log(quiet=args.quiet))
+        print(fused.summary())
     return 0

@@ -9,11 +9,15 @@ reference image. Views stream through: one reference's pixels are processed in c
 ``igev`` mode first stores, per pixel, the strictness at which it stops passing
 (:func:`consistency.dynamic_strictness`), bisects t on those numbers exactly as IGEV-MVS does on its
 ten full re-runs, then runs the dynamic check once more at the chosen t.
+
+:func:`fuse_to_ply` is the whole of ``mocha fuse`` for one scan: files in, one PLY out.
 """
 
 from __future__ import annotations
 
 import os
+import sys
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -31,10 +35,11 @@ from mocha_mvs.fusion.consistency import (
     ref_pixels,
     source_batch,
 )
-from mocha_mvs.fusion.inputs import FusionInputs
+from mocha_mvs.fusion.inputs import FusionInputs, open_inputs
 from mocha_mvs.io.ply import write_ply
 
-__all__ = ["FusionResult", "ViewStats", "fuse_scan", "write_cloud", "official_name", "DEFAULT_CHUNK"]
+__all__ = ["FusionResult", "ViewStats", "FusedPly", "fuse_scan", "fuse_to_ply", "write_cloud", "official_name",
+           "console_log", "DEFAULT_CHUNK"]
 
 # Reference pixels per chunk: 64k x 10 sources keeps each S x N intermediate at 2.6 MB (float32), in
 # cache on the 2-core CI machine; larger chunks were 4x slower there, smaller ones no faster.
@@ -244,3 +249,80 @@ def fuse_scan(inputs: FusionInputs, config: FusionConfig, *, device: str | torch
 def write_cloud(path: str | os.PathLike, result: FusionResult, normals: np.ndarray | None = None) -> None:
     """Write the fused cloud as binary PLY (xyz, rgb, optional normals), atomically."""
     write_ply(path, result.xyz, rgb=result.rgb, normals=normals)
+
+
+def console_log(*, quiet: bool = False, file=None) -> Callable[[str], None]:
+    """A ``log`` for :func:`fuse_scan` / :func:`fuse_to_ply` as ``mocha fuse`` prints: warnings to stderr,
+    other lines to ``file`` (default: stdout at the time of the call) unless ``quiet``."""
+
+    def log(msg: str) -> None:
+        if msg.startswith("warning"):
+            print(msg, file=sys.stderr)
+        elif not quiet:
+            print(msg, file=sys.stdout if file is None else file)
+
+    return log
+
+
+@dataclass
+class FusedPly:
+    """What :func:`fuse_to_ply` wrote: the cloud (before post-processing) and the points in the file."""
+
+    path: str | os.PathLike
+    label: str
+    mode: str
+    result: FusionResult
+    points: int
+    seconds: float
+
+    def summary(self) -> str:
+        """One line for the user (``mocha fuse`` prints it)."""
+        t = "" if self.result.t is None else f", t = {self.result.t:.4g}"
+        return (f"{self.label}: {self.points} points from {len(self.result.stats)} reference views (mode {self.mode}"
+                f"{t}) in {self.seconds:.1f} s -> {self.path}")
+
+
+def fuse_to_ply(scan_dir: str | os.PathLike, depth_dir: str | os.PathLike, out: str | os.PathLike, *,
+                config: FusionConfig | None = None, cam_dir: str | None = None,
+                pair_path: str | os.PathLike | None = None, rescale: str = "no", train_scan: int | None = None,
+                light: int = 3, intrinsics_scale: float | None = None, device: str | torch.device = "cpu",
+                dtype: torch.dtype = torch.float32, voxel: float | None = None, outlier_neighbors: int | None = None,
+                outlier_std: float = 2.0, normals: bool = False, label: str | None = None,
+                log: Callable[[str], None] | None = None) -> FusedPly:
+    """Fuse one scan's depth maps (``mocha mvs`` output) into a binary PLY, written atomically.
+
+    Args:
+        scan_dir, depth_dir, cam_dir, pair_path, rescale, train_scan, light, intrinsics_scale: the
+            inputs, as :func:`mocha_mvs.fusion.inputs.open_inputs`; confidence maps are read unless
+            ``config.conf_thresh`` is None.
+        out: the PLY file (replaced if it exists).
+        config: mode and thresholds (default: :class:`FusionConfig`'s, dynamic mode).
+        device, dtype: as :func:`fuse_scan`.
+        voxel, outlier_neighbors, outlier_std, normals: Open3D post-processing
+            (:func:`mocha_mvs.fusion.postprocess.postprocess`); none by default.
+        label: the scan's name in messages (default: the scan folder's name).
+        log: receives warnings (starting with ``warning``) and notes.
+
+    Raises:
+        MochaInputError: bad inputs, or no point survived in any view.
+    """
+    config = FusionConfig() if config is None else config
+    label = os.path.basename(os.path.normpath(scan_dir)) if label is None else label
+    log = log or (lambda msg: None)
+    start = time.perf_counter()
+    inputs = open_inputs(scan_dir, depth_dir, cam_dir=cam_dir, pair_path=pair_path, num_src=config.num_src,
+                         confidence="ignore" if config.conf_thresh is None else "auto", rescale=rescale,
+                         train_scan=train_scan, light=light, intrinsics_scale=intrinsics_scale)
+    if not inputs.use_confidence and config.uses_confidence:
+        log(f"{label}: no confidence/ folder in {depth_dir}: fusing without confidence filtering")
+    result = fuse_scan(inputs, config, device=device, dtype=dtype, log=log)
+    xyz, rgb, point_normals = result.xyz, result.rgb, None
+    if voxel or outlier_neighbors or normals:
+        from mocha_mvs.fusion.postprocess import postprocess
+
+        centres = np.array([inputs.layout.camera(v).center_world for v in inputs.views])
+        xyz, rgb, point_normals = postprocess(xyz, rgb, voxel=voxel, outlier_neighbors=outlier_neighbors,
+                                              outlier_std=outlier_std, normals=normals, camera_centres=centres)
+    write_ply(out, xyz, rgb=rgb, normals=point_normals)
+    return FusedPly(path=out, label=label, mode=config.mode, result=result, points=len(xyz),
+                    seconds=time.perf_counter() - start)

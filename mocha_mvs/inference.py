@@ -1,0 +1,252 @@
+"""Inference on files: the depth maps of a scan (:func:`run_mvs`) and the disparity of a rectified pair
+(:func:`run_stereo`).
+
+This is the library under ``mocha mvs`` and ``mocha stereo`` (which parse arguments and print),
+``mocha demo`` and ``tools/``. Both take a loaded model or a checkpoint (a path or a bundled model's
+name, see :mod:`mocha_mvs.zoo`), and inputs as paths or already read. Options are checked before
+anything is read, then the inputs, then the checkpoint, so a bad option costs no loading.
+
+:func:`run_mvs` writes, per reference view ``v`` (:func:`mvs_output_paths`):
+
+* ``OUT/depth_est/{v:08d}.pfm``: depth in the cameras' units (mm on DTU), 0 = invalid;
+* ``OUT/confidence/{v:08d}.pfm``: the head's confidence in [0, 1] (see :mod:`mocha_mvs.mvs`);
+* ``OUT/depth_png/{v:08d}.png`` and ``OUT/confidence_png/{v:08d}.png``: colour-mapped previews
+  (depth over the view's depth range, confidence over [0, 1]);
+* ``OUT/cams/{v:08d}_cam.txt``: the camera at the resolution of the depth map (fusion needs it when the
+  images were resized), with the depth range used.
+
+Every file is written atomically; a view whose outputs all exist is skipped, so an interrupted run
+resumes where it stopped. Image sizes must be multiples of 32 (:func:`target_size`).
+
+>>> sorted(mvs_output_paths("out", 3))
+['cam', 'confidence', 'confidence_png', 'depth', 'depth_png']
+>>> mvs_output_paths("out", 3)["depth"]
+'out/depth_est/00000003.pfm'
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from mocha_mvs.config import check_iters, resolve_iters
+from mocha_mvs.errors import MochaInputError
+from mocha_mvs.mvs import DIVISOR
+
+__all__ = ["MVSRun", "StereoRun", "run_mvs", "run_stereo", "mvs_output_paths", "target_size"]
+
+
+@dataclass
+class MVSRun:
+    """What :func:`run_mvs` did.
+
+    Attributes:
+        out: the output folder, as given.
+        written: reference views computed by this call, in order.
+        skipped: reference views whose outputs already existed.
+        size: (W, H) of the depth maps.
+        views: views per depth map (reference + sources).
+        iters: update iterations run.
+    """
+
+    out: str | os.PathLike
+    written: list[int] = field(default_factory=list)
+    skipped: list[int] = field(default_factory=list)
+    size: tuple[int, int] = (0, 0)
+    views: int = 0
+    iters: int = 0
+
+    def summary(self) -> str:
+        """One line for the user (``mocha mvs`` prints it)."""
+        return (f"{self.out}: {len(self.written)} depth maps at {self.size[0]}x{self.size[1]} ({self.views} views, "
+                f"{self.iters} iterations), {len(self.skipped)} already done")
+
+
+@dataclass
+class StereoRun:
+    """What :func:`run_stereo` computed: ``H x W`` float32 disparity (pixels, left-referenced), the
+    iterations run and the forward's wall time (seconds)."""
+
+    disparity: np.ndarray
+    iters: int
+    seconds: float
+
+
+def mvs_output_paths(out: str | os.PathLike, view: int) -> dict[str, str]:
+    """The files :func:`run_mvs` writes for one reference view."""
+    return {"depth": os.path.join(out, "depth_est", f"{view:08d}.pfm"),
+            "confidence": os.path.join(out, "confidence", f"{view:08d}.pfm"),
+            "depth_png": os.path.join(out, "depth_png", f"{view:08d}.png"),
+            "confidence_png": os.path.join(out, "confidence_png", f"{view:08d}.png"),
+            "cam": os.path.join(out, "cams", f"{view:08d}_cam.txt")}
+
+
+def target_size(width: int, height: int, image_size: str | tuple[int, int] | None, max_size: int | None,
+                where: str) -> tuple[int, int] | None:
+    """(W, H) to resize to, or None to keep the files' size; raises on sizes that cannot run.
+
+    Args:
+        width, height: the files' size.
+        image_size: ``"WxH"`` or (W, H): resize to exactly this.
+        max_size: longest side at most this, each side rounded down to a multiple of 32.
+        where: the file the size is from, for the error message.
+
+    >>> target_size(1600, 1200, "1600x1152", None, "x"), target_size(1600, 1200, None, 800, "x")
+    ((1600, 1152), (800, 576))
+    """
+    if image_size is not None and max_size is not None:
+        raise MochaInputError("give --image-size or --max-size, not both")
+    if isinstance(image_size, tuple):
+        w, h = image_size
+    elif image_size is not None:
+        try:
+            w, h = (int(s) for s in image_size.lower().split("x"))
+        except ValueError:
+            raise MochaInputError(f"--image-size {image_size!r}: expected WxH, e.g. 1600x1152") from None
+    elif max_size is not None:
+        scale = min(1.0, max_size / max(width, height))
+        w = int(width * scale) // DIVISOR * DIVISOR
+        h = int(height * scale) // DIVISOR * DIVISOR
+    else:
+        w, h = width, height
+    if w < DIVISOR or h < DIVISOR or w % DIVISOR or h % DIVISOR:
+        hint = "" if image_size or max_size else \
+            " (resize with --image-size WxH, e.g. 1600x1152 for DTU, or --max-size N)"
+        raise MochaInputError(f"{where}: image size {w}x{h} is not a multiple of {DIVISOR}{hint}")
+    return None if (w, h) == (width, height) else (w, h)
+
+
+def _model(model, head: str) -> torch.nn.Module:
+    """A loaded model as it is; a checkpoint path or bundled name loaded, checked to be of ``head``."""
+    if isinstance(model, torch.nn.Module):
+        return model
+    from mocha_mvs.api import load_model
+
+    return load_model(model, expect_head=head)
+
+
+def run_mvs(model, scan, out: str | os.PathLike, *, views: int = 5, iters: int | None = None,
+            ref_views: list[int] | None = None, image_size: str | tuple[int, int] | None = None,
+            max_size: int | None = None, num_depths: int = 192, interval_scale: float = 1.06,
+            cam_dir: str | None = None, train_scan: int | None = None, light: int = 3,
+            intrinsics_scale: float | None = None, progress: bool = False) -> MVSRun:
+    """Depth maps and confidence of the reference views of a scan, written under ``out``.
+
+    Args:
+        model: a MoCha-MVS model, or a checkpoint (path or bundled name) of one.
+        scan: a :class:`~mocha_mvs.io.scan.ScanLayout`, or a scan folder (``images/``, ``cams/`` or
+            ``cams_1/``, ``pair.txt``), or a DTU training root with ``train_scan``; a folder is opened
+            with :func:`mocha_mvs.io.train_scan.open_scan` and ``cam_dir``, ``train_scan``, ``light``,
+            ``intrinsics_scale``.
+        out: output folder (see the module's docstring).
+        views: reference + source views per depth map.
+        iters: update iterations (default: the checkpoint's).
+        ref_views: only these reference views (default: every one of ``pair.txt``).
+        image_size, max_size: resize first (:func:`target_size`); default: the files' size.
+        num_depths, interval_scale: how a ``DEPTH_MIN DEPTH_INTERVAL`` cam line becomes a range.
+        progress: show a progress bar (stderr).
+
+    Raises:
+        MochaInputError, MochaFormatError: bad options, inputs or checkpoint, before anything is written.
+    """
+    from tqdm import tqdm
+
+    from mocha_mvs.data.dtu import MVSTestDataset
+    from mocha_mvs.io.cams import CamFile, DepthLine, write_cam
+    from mocha_mvs.io.images import image_size as read_size
+    from mocha_mvs.io.images import write_image
+    from mocha_mvs.io.pfm import write_pfm
+    from mocha_mvs.io.scan import ScanLayout
+    from mocha_mvs.io.train_scan import open_scan
+    from mocha_mvs.viz import colourise
+
+    check_iters(iters)
+    if views < 2:
+        raise MochaInputError(f"--views must be >= 2 (a reference and a source), got {views}")
+    layout = scan if isinstance(scan, ScanLayout) else open_scan(
+        scan, train_scan=train_scan, light=light, cam_dir=cam_dir, intrinsics_scale=intrinsics_scale)
+    model = _model(model, "mocha_mvs")
+    dataset = MVSTestDataset([layout], num_views=views, ref_views=ref_views,
+                             pixel_center=model.config.k_scaling == "pixel_center", num_depths=num_depths,
+                             interval_scale=interval_scale)
+    if ref_views is not None:
+        unknown = sorted(set(ref_views) - set(layout.pairs.refs))
+        if unknown:
+            raise MochaInputError(f"{layout.root}/pair.txt: no reference view {unknown[0]} (--ref-views)")
+    if len(dataset) == 0:
+        raise MochaInputError(f"{layout.root}: no reference view to run")
+    first = layout.images[dataset.metas[0][1]]
+    w0, h0 = read_size(first)
+    dataset.image_size = target_size(w0, h0, image_size, max_size, first)
+    iters = resolve_iters(model.config, iters)
+
+    run = MVSRun(out=out, size=dataset.image_size or (w0, h0), views=views, iters=iters)
+    todo = []  # dataset indices
+    for i, (_, ref, _) in enumerate(dataset.metas):
+        if all(os.path.isfile(p) for p in mvs_output_paths(out, ref).values()):
+            run.skipped.append(ref)
+        else:
+            todo.append(i)
+    bar = tqdm(todo, desc="mocha mvs", unit="view", disable=not progress)
+    for i in bar:
+        item = dataset[i]
+        ref = int(item["view_ids"][0])
+        bar.set_postfix(view=ref)
+        with torch.inference_mode():
+            pred = model(item["images"][None], item["intrinsics"][None], item["cam_T_world"][None],
+                         item["depth_min"][None].double(), item["depth_max"][None].double(), iters=iters)
+        depth = pred["depth"][0, 0].numpy()
+        conf = pred["confidence"][0, 0].numpy()
+        lo, hi = float(item["depth_min"]), float(item["depth_max"])
+        paths = mvs_output_paths(out, ref)
+        write_pfm(paths["depth"], depth)
+        write_pfm(paths["confidence"], conf)
+        write_image(paths["depth_png"], colourise(depth, lo, hi, depth > 0))
+        write_image(paths["confidence_png"], colourise(conf, 0.0, 1.0))
+        write_cam(paths["cam"], CamFile(K=item["intrinsics"][0].double().numpy(),
+                                        cam_T_world=item["cam_T_world"][0].double().numpy(),
+                                        depth_line=DepthLine.MIN_MAX, depth_min=lo, depth_max=hi))
+        run.written.append(ref)
+    return run
+
+
+def _image(image, side: str) -> tuple[np.ndarray, str]:
+    """An ``H x W x 3`` uint8 RGB image and its name for messages (the path, or ``side``)."""
+    if isinstance(image, np.ndarray):
+        return image, side
+    from mocha_mvs.io.images import read_image
+
+    return read_image(image), os.fspath(image)
+
+
+def run_stereo(model, left, right, *, iters: int | None = None) -> StereoRun:
+    """Left-referenced disparity of a rectified pair.
+
+    Args:
+        model: a MoCha-Stereo model, or a checkpoint (path or bundled name) of one.
+        left, right: image paths, or ``H x W x 3`` RGB arrays (values 0..255) of one size.
+        iters: update iterations (default: the checkpoint's).
+
+    Raises:
+        MochaInputError, MochaFormatError: bad options, images of two sizes, or a bad checkpoint.
+    """
+    check_iters(iters)
+    left, left_name = _image(left, "left")
+    right, right_name = _image(right, "right")
+    if left.shape != right.shape:
+        raise MochaInputError(f"{left_name} is {left.shape[1]}x{left.shape[0]} but {right_name} is "
+                              f"{right.shape[1]}x{right.shape[0]}; a rectified pair has one size")
+    model = _model(model, "mocha_stereo")
+    iters = resolve_iters(model.config, iters)
+
+    def to_tensor(a: np.ndarray) -> torch.Tensor:  # H x W x 3 -> 1 x 3 x H x W
+        return torch.from_numpy(np.ascontiguousarray(a)).permute(2, 0, 1)[None].float()
+
+    t0 = time.perf_counter()
+    with torch.inference_mode():
+        disp = model(to_tensor(left), to_tensor(right), iters=iters)[0, 0].numpy()
+    return StereoRun(disparity=disp, iters=iters, seconds=time.perf_counter() - t0)
