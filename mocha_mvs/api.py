@@ -1,8 +1,14 @@
-"""Python API: ``load_model(path)`` returns a ready (eval-mode) model from a mocha checkpoint, with the
-architecture taken from the checkpoint's embedded config (no flags).
+"""Python API: ``load_model(path_or_name)`` returns a ready (eval-mode) model from a mocha checkpoint
+or a bundled model's name (:mod:`mocha_mvs.zoo`), with the architecture taken from the checkpoint's
+embedded config (no flags); ``save_model`` writes one. Running a model on files is
+:mod:`mocha_mvs.inference` (``run_mvs``, ``run_stereo``).
 
-Heads are looked up by the name stored in the checkpoint. Another head (e.g. the MVS one) registers
-itself by adding an entry to :data:`HEADS`: ``name -> (module, config class, builder)``.
+Heads are looked up by the name stored in the checkpoint in :data:`HEADS`: ``name -> (module, config
+class, builder)``; a new head adds its entry there.
+
+>>> model = load_model("stereo-tiny-synth")
+>>> model.config.head, model.training
+('mocha_stereo', False)
 """
 
 from __future__ import annotations
