@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["RayCheck", "principal_ray_check"]
+__all__ = ["RayCheck", "principal_ray_check", "unconverging_views"]
 
 
 @dataclass(frozen=True)
@@ -52,3 +52,28 @@ def principal_ray_check(ref_T_world: np.ndarray, src_T_world: np.ndarray) -> Ray
     depth_src = float((src_T_world[:3, :3] @ mid + src_T_world[:3, 3])[2])
     angle = float(np.degrees(np.arccos(np.clip(b, -1.0, 1.0))))
     return RayCheck(depth_ref, depth_src, float(np.linalg.norm(p1 - p2)), angle)
+
+
+def unconverging_views(scan) -> list[int]:
+    """Reference views of a scan (:class:`~mocha_mvs.io.scan.ScanLayout`) whose optical axis and its best
+    source's do not meet in front of both cameras within the depth range (``mocha check``'s rig test).
+
+    A view without sources passes; the depth range is tested only where the cam file has one and the
+    axes are more than 2 degrees apart (nearly parallel axes meet anywhere).
+    """
+    # A pose in the wrong unit or convention usually makes neighbouring optical axes meet behind a camera
+    # or far outside the depth range. (Not every mix-up: DTU's rig is nearly symmetric under a
+    # camera-to-world swap; only image evidence such as masks exposes that one, see tests/test_real_dtu.py.)
+    bad = []
+    for ref, srcs in zip(scan.pairs.refs, scan.pairs.sources, strict=True):
+        if not srcs:
+            continue
+        cam = scan.camera(ref)
+        rc = principal_ray_check(cam.cam_T_world, scan.camera(srcs[0]).cam_T_world)
+        ok = rc.depth_ref > 0 and rc.depth_src > 0
+        if ok and cam.depth_line.value != "none" and rc.angle_deg > 2.0:
+            lo, hi = cam.depth_range()
+            ok = 0.5 * lo <= rc.depth_ref <= 2.0 * hi
+        if not ok:
+            bad.append(ref)
+    return bad

@@ -19,7 +19,7 @@ def run(args: argparse.Namespace) -> int:
     from mocha_mvs.errors import MochaInputError
     from mocha_mvs.io.images import image_size
     from mocha_mvs.io.scan import find_scan
-    from mocha_mvs.rig import principal_ray_check
+    from mocha_mvs.rig import unconverging_views
 
     scan = find_scan(args.scan, cam_dir=args.cam_dir, pair_path=args.pair)
     views = scan.view_ids
@@ -43,21 +43,7 @@ def run(args: argparse.Namespace) -> int:
         lo = min(r[0] for r in depth_ranges)
         hi = max(r[1] for r in depth_ranges)
         print(f"depth range {lo:.3f} .. {hi:.3f} (over all views)")
-    # A pose in the wrong unit or convention usually makes neighbouring optical axes meet behind a camera
-    # or far outside the depth range. (Not every mix-up: DTU's rig is nearly symmetric under a
-    # camera-to-world swap; only image evidence such as masks exposes that one, see tests/test_real_dtu.py.)
-    bad = []
-    for ref, srcs in zip(scan.pairs.refs, scan.pairs.sources, strict=True):
-        if not srcs:
-            continue
-        cam = scan.camera(ref)
-        rc = principal_ray_check(cam.cam_T_world, scan.camera(srcs[0]).cam_T_world)
-        ok = rc.depth_ref > 0 and rc.depth_src > 0
-        if ok and cam.depth_line.value != "none" and rc.angle_deg > 2.0:
-            lo, hi = cam.depth_range()
-            ok = 0.5 * lo <= rc.depth_ref <= 2.0 * hi
-        if not ok:
-            bad.append(ref)
+    bad = unconverging_views(scan)
     if bad:
         raise MochaInputError(
             f"{scan.root}: the optical axes of views {bad[:10]} and their best source view do not meet in front of "
