@@ -80,6 +80,22 @@ def test_mvs_on_real_dtu_scan24_is_resumable(scan, weights, tmp_path, capsys):
     assert "0 depth maps" in capsys.readouterr().out
 
 
+def test_run_mvs_takes_a_loaded_model_and_a_layout(scan, weights, tmp_path):
+    from mocha_mvs.api import load_model
+    from mocha_mvs.inference import run_mvs
+    from mocha_mvs.io.scan import find_scan
+
+    model, layout = load_model(weights), find_scan(scan)
+    with pytest.raises(MochaInputError, match="--iters must be >= 1"):
+        run_mvs(model, layout, tmp_path / "o", iters=0)
+    run = run_mvs(model, layout, tmp_path / "o", ref_views=[23], image_size=(128, 96), views=3, iters=1)
+    assert (run.written, run.skipped, run.size, run.iters) == ([23], [], (128, 96), 1)
+    again = run_mvs(model, layout, tmp_path / "o", ref_views=[23], image_size=(128, 96), views=3)
+    assert (again.written, again.skipped, again.iters) == ([], [23], model.config.iters)
+    assert again.summary() == f"{tmp_path / 'o'}: 0 depth maps at 128x96 (3 views, {model.config.iters} " \
+                              "iterations), 1 already done"
+
+
 def test_mvs_errors(scan, weights, tmp_path, capsys):
     base = ["mvs", "--weights", str(weights), "--scan-dir", str(scan), "--out", str(tmp_path / "o"), "--no-progress"]
     assert main(base + ["--ref-views", "23"]) == 2  # 400x300 is not a multiple of 32

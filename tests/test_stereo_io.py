@@ -240,6 +240,22 @@ def test_stereo_command_on_cones(tiny, tmp_path, capsys):
     assert read_image(png).shape == (375, 450, 3)
 
 
+def test_run_stereo_on_arrays_gives_what_the_model_gives(tiny):
+    from mocha_mvs.inference import run_stereo
+
+    rng = np.random.default_rng(0)
+    left, right = (rng.integers(0, 256, (40, 70, 3), dtype=np.uint8) for _ in range(2))
+    res = run_stereo(tiny, left, right, iters=2)
+    with torch.inference_mode():
+        expect = tiny(torch.from_numpy(left).permute(2, 0, 1)[None].float(),
+                      torch.from_numpy(right).permute(2, 0, 1)[None].float(), iters=2)[0, 0].numpy()
+    np.testing.assert_array_equal(res.disparity, expect)
+    assert res.iters == 2 and res.seconds > 0
+    assert run_stereo(tiny, left, right).iters == tiny.config.iters
+    with pytest.raises(MochaInputError, match="left is 70x40 but right is 70x39"):
+        run_stereo(tiny, left, right[:39])
+
+
 def test_stereo_command_rejects_pairs_of_different_sizes(tiny, tmp_path, capsys):
     from mocha_mvs.io.images import read_image, write_image
 
