@@ -104,7 +104,7 @@ def run_one(config_name: str, size: str, iters: int, threads: int, overrides: li
     dt = time.perf_counter() - t0
     c1 = resource.getrusage(resource.RUSAGE_SELF)
     cpu = (c1.ru_utime - c0.ru_utime) + (c1.ru_stime - c0.ru_stime)
-    depth = out["depth"][0, 0].numpy()
+    depth = out.depth[0, 0].numpy()
     if save:
         np.save(save, depth)
     return {"config": config_name, "size": size, "iters": iters, "threads": threads, "overrides": overrides,

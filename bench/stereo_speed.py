@@ -61,7 +61,7 @@ def _run(args) -> None:
         busy0, hz = _cpu_jiffies()
         own0 = time.process_time()
         t0 = time.perf_counter()
-        out = model(left, right, iters=args.iters)
+        out = model(left, right, iters=args.iters).estimate
         wall = time.perf_counter() - t0
         own = time.process_time() - own0
         busy1, _ = _cpu_jiffies()

@@ -27,14 +27,14 @@ class Feature(nn.Module):
     trainable, as MoCha-Stereo does.
     """
 
-    def __init__(self, backbone: str = "tf_efficientnetv2_l", backbone_channels=None, freeze_backbone: bool = True):
+    def __init__(self, backbone: str = "tf_efficientnetv2_l", *, backbone_channels=None, freeze_backbone: bool = True):
         super().__init__()
         self.backbone = build_backbone(backbone, backbone_channels)
         _, c4, c8, c16, c32 = self.backbone.channels
         self.deconv32_16 = Conv2x(c32, c16, deconv=True, norm="instance")
         self.deconv16_8 = Conv2x(c16 * 2, c8, deconv=True, norm="instance")
         self.deconv8_4 = Conv2x(c8 * 2, c4, deconv=True, norm="instance")
-        self.conv4 = ConvNormAct(c4 * 2, c4 * 2, 3, 1, 1, norm="instance")
+        self.conv4 = ConvNormAct(c4 * 2, c4 * 2, 3, stride=1, padding=1, norm="instance")
         self.channels = [c4 * 2, c8 * 2, c16 * 2, c32]
         if freeze_backbone:
             for p in self.backbone.blocks.parameters():
@@ -48,7 +48,7 @@ class Feature(nn.Module):
         return [x4, x8, x16, x32]
 
 
-def in_stem(in_channels: int, out_channels: int, stride: int = 2) -> nn.Sequential:
+def in_stem(in_channels: int, out_channels: int, *, stride: int = 2) -> nn.Sequential:
     """IGEV's stem: ConvIN 3x3 (LeakyReLU 0.01), Conv 3x3 (no bias), InstanceNorm, ReLU.
 
     ``B x Cin x H x W -> B x Cout x H/stride x W/stride``.
@@ -58,7 +58,7 @@ def in_stem(in_channels: int, out_channels: int, stride: int = 2) -> nn.Sequenti
         torch.Size([1, 32, 8, 8])
     """
     return nn.Sequential(
-        ConvNormAct(in_channels, out_channels, 3, stride, 1, norm="instance"),
+        ConvNormAct(in_channels, out_channels, 3, stride=stride, padding=1, norm="instance"),
         nn.Conv2d(out_channels, out_channels, 3, 1, 1, bias=False),
         nn.InstanceNorm2d(out_channels), nn.ReLU())
 
@@ -71,7 +71,7 @@ class MatchingDescriptor(nn.Module):
 
     def __init__(self, in_channels: int, out_channels: int):
         super().__init__()
-        self.conv = ConvNormAct(in_channels, out_channels, 3, 1, 1, norm="instance")
+        self.conv = ConvNormAct(in_channels, out_channels, 3, stride=1, padding=1, norm="instance")
         self.desc = nn.Conv2d(out_channels, out_channels, 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -86,7 +86,7 @@ class ResidualBlock(nn.Module):
     converter keeps the ``downsample.1`` copy, which is the one the official strict load leaves in place.
     """
 
-    def __init__(self, in_planes: int, planes: int, norm: str = "batch", stride: int = 1):
+    def __init__(self, in_planes: int, planes: int, *, norm: str = "batch", stride: int = 1):
         super().__init__()
         self.conv1 = nn.Conv2d(in_planes, planes, 3, padding=1, stride=stride)
         self.conv2 = nn.Conv2d(planes, planes, 3, padding=1)
@@ -131,7 +131,7 @@ class ContextNetwork(nn.Module):
     ``num_levels`` entries), each ``B x dim x h x w``.
     """
 
-    def __init__(self, out_dims=((128, 128, 128), (128, 128, 128)), norm: str = "batch", downsample: int = 2,
+    def __init__(self, *, out_dims=((128, 128, 128), (128, 128, 128)), norm: str = "batch", downsample: int = 2,
                  num_levels: int = 3, widths=(64, 96, 128)):
         super().__init__()
         self.num_levels = num_levels
@@ -144,14 +144,15 @@ class ContextNetwork(nn.Module):
         self.layer4 = self._layer(w3, w3, norm, 2)
         self.layer5 = self._layer(w3, w3, norm, 2)
         self.outputs04 = nn.ModuleList(
-            nn.Sequential(ResidualBlock(w3, w3, norm), nn.Conv2d(w3, d[2], 3, padding=1)) for d in out_dims)
+            nn.Sequential(ResidualBlock(w3, w3, norm=norm), nn.Conv2d(w3, d[2], 3, padding=1)) for d in out_dims)
         self.outputs08 = nn.ModuleList(
-            nn.Sequential(ResidualBlock(w3, w3, norm), nn.Conv2d(w3, d[1], 3, padding=1)) for d in out_dims)
+            nn.Sequential(ResidualBlock(w3, w3, norm=norm), nn.Conv2d(w3, d[1], 3, padding=1)) for d in out_dims)
         self.outputs16 = nn.ModuleList(nn.Conv2d(w3, d[0], 3, padding=1) for d in out_dims)
 
     @staticmethod
     def _layer(in_ch: int, ch: int, norm: str, stride: int) -> nn.Sequential:
-        return nn.Sequential(ResidualBlock(in_ch, ch, norm, stride), ResidualBlock(ch, ch, norm, 1))
+        return nn.Sequential(ResidualBlock(in_ch, ch, norm=norm, stride=stride),
+                             ResidualBlock(ch, ch, norm=norm, stride=1))
 
     def forward(self, x: torch.Tensor) -> list[list[torch.Tensor]]:
         x = F.relu(self.norm1(self.conv1(x)))

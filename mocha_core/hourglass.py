@@ -16,11 +16,11 @@ __all__ = ["Hourglass3D"]
 
 
 def _c3(i: int, o: int, k: int = 3, s: int = 1, p: int = 1) -> ConvNormAct:
-    return ConvNormAct(i, o, k, s, p, dim=3, norm="batch", act="leaky_relu")
+    return ConvNormAct(i, o, k, stride=s, padding=p, dim=3, norm="batch", act="leaky_relu")
 
 
 def _up3(i: int, o: int) -> ConvNormAct:
-    return ConvNormAct(i, o, 4, 2, 1, dim=3, transposed=True, norm="batch", act="leaky_relu")
+    return ConvNormAct(i, o, 4, stride=2, padding=1, dim=3, transposed=True, norm="batch", act="leaky_relu")
 
 
 class Hourglass3D(nn.Module):
@@ -36,7 +36,7 @@ class Hourglass3D(nn.Module):
     ``B x g_i x H/2^(i+1) x W/2^(i+1)``. Returns ``B x out x D x H x W``.
     """
 
-    def __init__(self, in_channels: int = 8, guide_channels=(192, 448, 384), out_channels: int = 8):
+    def __init__(self, *, in_channels: int = 8, guide_channels=(192, 448, 384), out_channels: int = 8):
         super().__init__()
         c = in_channels
         g8, g16, g32 = guide_channels
@@ -46,15 +46,15 @@ class Hourglass3D(nn.Module):
         self.conv3_up = _up3(6 * c, 4 * c)
         self.conv2_up = _up3(4 * c, 2 * c)
         # Upstream builds a BatchNorm here too but never applies it (bn=False); it is not created.
-        self.conv1_up = ConvNormAct(2 * c, out_channels, 4, 2, 1, dim=3, transposed=True, norm=None, act=None,
-                                    bias=False)
-        self.agg_0 = nn.Sequential(_c3(8 * c, 4 * c, 1, 1, 0), _c3(4 * c, 4 * c), _c3(4 * c, 4 * c))
-        self.agg_1 = nn.Sequential(_c3(4 * c, 2 * c, 1, 1, 0), _c3(2 * c, 2 * c), _c3(2 * c, 2 * c))
-        self.feature_att_8 = FeatureAtt(2 * c, g8)
-        self.feature_att_16 = FeatureAtt(4 * c, g16)
-        self.feature_att_32 = FeatureAtt(6 * c, g32)
-        self.feature_att_up_16 = FeatureAtt(4 * c, g16)
-        self.feature_att_up_8 = FeatureAtt(2 * c, g8)
+        self.conv1_up = ConvNormAct(2 * c, out_channels, 4, stride=2, padding=1, dim=3, transposed=True, norm=None,
+                                    act=None, bias=False)
+        self.agg_0 = nn.Sequential(_c3(8 * c, 4 * c, k=1, s=1, p=0), _c3(4 * c, 4 * c), _c3(4 * c, 4 * c))
+        self.agg_1 = nn.Sequential(_c3(4 * c, 2 * c, k=1, s=1, p=0), _c3(2 * c, 2 * c), _c3(2 * c, 2 * c))
+        self.feature_att_8 = FeatureAtt(cv_channels=2 * c, feat_channels=g8)
+        self.feature_att_16 = FeatureAtt(cv_channels=4 * c, feat_channels=g16)
+        self.feature_att_32 = FeatureAtt(cv_channels=6 * c, feat_channels=g32)
+        self.feature_att_up_16 = FeatureAtt(cv_channels=4 * c, feat_channels=g16)
+        self.feature_att_up_8 = FeatureAtt(cv_channels=2 * c, feat_channels=g8)
 
     def forward(self, x: torch.Tensor, guides: list[torch.Tensor]) -> torch.Tensor:
         g8, g16, g32 = guides

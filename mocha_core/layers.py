@@ -58,7 +58,7 @@ class ConvNormAct(nn.Module):
         torch.Size([1, 8, 4, 4])
     """
 
-    def __init__(self, in_channels: int, out_channels: int, kernel_size=3, stride=1, padding=1, dilation=1,
+    def __init__(self, in_channels: int, out_channels: int, kernel_size=3, *, stride=1, padding=1, dilation=1,
                  dim: int = 2, transposed: bool = False, norm: str | None = "batch", act: str | None = "leaky_relu",
                  negative_slope: float = 0.01, bias: bool | None = None, groups: int = 1):
         super().__init__()
@@ -100,7 +100,7 @@ class Conv2x(nn.Module):
         torch.Size([1, 16, 8, 8])
     """
 
-    def __init__(self, in_channels: int, out_channels: int, deconv: bool = False, dim: int = 2,
+    def __init__(self, in_channels: int, out_channels: int, *, deconv: bool = False, dim: int = 2,
                  keep_concat: bool = True, norm: str = "batch", act: str = "leaky_relu", negative_slope: float = 0.01,
                  mismatch: str = "resize"):
         super().__init__()
@@ -127,7 +127,7 @@ class FeatureAtt(nn.Module):
     ``cv``: ``B x Ccv x D x H x W``; ``feat``: ``B x Cfeat x H x W``. The weight is broadcast over D.
     """
 
-    def __init__(self, cv_channels: int, feat_channels: int):
+    def __init__(self, *, cv_channels: int, feat_channels: int):
         super().__init__()
         self.feat_att = nn.Sequential(
             ConvNormAct(feat_channels, feat_channels // 2, 1, stride=1, padding=0, norm="batch", act="leaky_relu"),

@@ -15,7 +15,8 @@ import torch.nn.functional as F
 
 from mocha_core.checks import check_shape
 
-__all__ = ["linear_sample_1d", "GeometryEncodingVolume", "AllPairsCorrelation", "CombinedGeoEncodingVolume"]
+__all__ = ["linear_sample_1d", "GeometryEncodingVolume", "AllPairsCorrelation", "InterleavedLookup",
+           "CombinedGeoEncodingVolume"]
 
 
 def linear_sample_1d(vol: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
@@ -63,7 +64,7 @@ class GeometryEncodingVolume:
     inverse-depth bin) returns per level ``B x H x W x (C (2r+1))`` in channel-major order (c * (2r+1) + tap).
     """
 
-    def __init__(self, volume: torch.Tensor, levels: int = 2, radius: int = 4):
+    def __init__(self, volume: torch.Tensor, *, levels: int = 2, radius: int = 4):
         check_shape(volume, ("B", "C", "D", "H", "W"), "volume")
         b, c, d, h, w = volume.shape
         self.shape = (b, c, d, h, w)
@@ -87,7 +88,7 @@ class AllPairsCorrelation:
     per level ``B x H x W x (2r+1)``.
     """
 
-    def __init__(self, fl: torch.Tensor, fr: torch.Tensor, levels: int = 2, radius: int = 4):
+    def __init__(self, fl: torch.Tensor, fr: torch.Tensor, *, levels: int = 2, radius: int = 4):
         dims: dict[str, int] = {}
         check_shape(fl, ("B", "C", "H", "W"), "fl", dims)
         check_shape(fr, ("B", "C", "H", "W2"), "fr", dims)
@@ -107,25 +108,38 @@ class AllPairsCorrelation:
                 for i, vol in enumerate(self.pyramid)]
 
 
-class CombinedGeoEncodingVolume:
+class InterleavedLookup:
+    """Several pyramids looked up at one index and concatenated level by level: ``[a_0, b_0, a_1, b_1, ...]``.
+
+    ``sources``: objects with ``lookup_levels(index) -> [B x H x W x C_l]`` per level (e.g.
+    :class:`GeometryEncodingVolume`, :class:`AllPairsCorrelation`), all with the same number of levels.
+    ``__call__(index)``: ``index: B x 1 x H x W`` -> ``B x sum(C) x H x W`` float32 (the update operator's input).
+    """
+
+    def __init__(self, *sources):
+        self.sources = sources
+
+    def __call__(self, index: torch.Tensor) -> torch.Tensor:
+        parts: list[torch.Tensor] = []
+        for level in zip(*(s.lookup_levels(index) for s in self.sources)):
+            parts += level
+        return torch.cat(parts, dim=-1).permute(0, 3, 1, 2).contiguous().float()  # B x CH x H x W
+
+
+class CombinedGeoEncodingVolume(InterleavedLookup):
     """IGEV-Stereo's lookup: per level the geometry volume then the all-pairs correlation.
 
     ``__call__(disp)``: ``disp: B x 1 x H x W`` (1/4-res pixels) -> ``B x L (C+1)(2r+1) x H x W`` float32,
     channel order ``[geo_0, corr_0, geo_1, corr_1, ...]`` (162 channels for C=8, L=2, r=4).
     """
 
-    def __init__(self, match_left: torch.Tensor, match_right: torch.Tensor, geo_volume: torch.Tensor,
+    def __init__(self, match_left: torch.Tensor, match_right: torch.Tensor, geo_volume: torch.Tensor, *,
                  levels: int = 2, radius: int = 4):
-        self.geo = GeometryEncodingVolume(geo_volume.float(), levels, radius)
-        self.corr = AllPairsCorrelation(match_left.float(), match_right.float(), levels, radius)
+        self.geo = GeometryEncodingVolume(geo_volume.float(), levels=levels, radius=radius)
+        self.corr = AllPairsCorrelation(match_left.float(), match_right.float(), levels=levels, radius=radius)
+        super().__init__(self.geo, self.corr)
 
     @property
     def channels(self) -> int:
         c = self.geo.shape[1]
         return len(self.geo.pyramid) * (c + 1) * (2 * self.geo.radius + 1)
-
-    def __call__(self, disp: torch.Tensor) -> torch.Tensor:
-        parts = []
-        for g, c in zip(self.geo.lookup_levels(disp), self.corr.lookup_levels(disp)):
-            parts += [g, c]
-        return torch.cat(parts, dim=-1).permute(0, 3, 1, 2).contiguous().float()  # B x CH x H x W

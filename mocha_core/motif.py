@@ -70,15 +70,15 @@ class MotifChannelAttention(nn.Module):
     Returns dict name -> ``B x C_s x h_s x w_s``.
     """
 
-    def __init__(self, channels: dict[str, int], variant: str = "v1.1", windows: int = 4):
+    def __init__(self, channels: dict[str, int], *, variant: str = "v1.1", windows: int = 4):
         super().__init__()
         if variant not in VARIANTS:
             raise ValueError(f"unknown MCA variant {variant!r}; expected one of {VARIANTS}")
         self.variant = variant
         mul = 2 if variant == "v1.1" else 1
         self.sw = nn.ModuleDict({k: nn.Conv2d(c * mul, windows, 3, 1, 1, bias=False) for k, c in channels.items()})
-        self.camp = nn.ModuleDict({
-            k: ConvNormAct(windows, 1, 3, 1, 1, dim=3, norm="instance", act="leaky_relu") for k in channels})
+        self.camp = nn.ModuleDict({k: ConvNormAct(windows, 1, 3, stride=1, padding=1, dim=3, norm="instance",
+                                                  act="leaky_relu") for k in channels})
 
     def forward(self, left: dict[str, torch.Tensor], right: dict[str, torch.Tensor] | None = None):
         out = {}

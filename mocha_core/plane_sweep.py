@@ -77,11 +77,11 @@ class PixelViewWeight(nn.Module):
     ``depth_chunk`` at a time (a 16-channel map per slice is the largest tensor here).
     """
 
-    def __init__(self, num_groups: int = 1, hidden: int = 16, depth_chunk: int = 8):
+    def __init__(self, *, num_groups: int = 1, hidden: int = 16, depth_chunk: int = 8):
         super().__init__()
         self.depth_chunk = depth_chunk
         self.conv = nn.Sequential(
-            ConvNormAct(num_groups, hidden, 3, 1, 1, norm=None, act="relu", bias=False),
+            ConvNormAct(num_groups, hidden, 3, stride=1, padding=1, norm=None, act="relu", bias=False),
             nn.Conv2d(hidden, 1, 1, stride=1, padding=0))
 
     def forward(self, corr: torch.Tensor) -> torch.Tensor:
@@ -104,7 +104,7 @@ class ViewWeightedAggregation:
     ``result() -> B x G x D x H x W``.
     """
 
-    def __init__(self, eps: float = 1e-5):
+    def __init__(self, *, eps: float = 1e-5):
         self.total = None
         self.weight_sum = eps
 

@@ -26,7 +26,7 @@ __all__ = ["SimpleUNet", "REMP"]
 
 
 def _bnrelu(i: int, o: int, s: int = 1, dil: int = 1) -> ConvNormAct:
-    return ConvNormAct(i, o, 3, s, dil, dilation=dil, norm="batch", act="relu")
+    return ConvNormAct(i, o, 3, stride=s, padding=dil, dilation=dil, norm="batch", act="relu")
 
 
 def _up(i: int, o: int) -> Conv2x:
@@ -40,7 +40,7 @@ def _down(i: int, o: int) -> Conv2x:
 class SimpleUNet(nn.Module):
     """DLNR's two-pass hourglass on ``B x C x H x W`` (BN + ReLU; H, W divisible by 16) -> same shape."""
 
-    def __init__(self, channels: int = 32):
+    def __init__(self, *, channels: int = 32):
         super().__init__()
         self.conv1a = _bnrelu(channels, 48, 2)
         self.conv2a = _bnrelu(48, 64, 2)
@@ -87,12 +87,12 @@ class REMP(nn.Module):
     ``image: B x Ci x H x W``. Returns ``B x 1 x H x W`` correction (and ``r`` if requested).
     """
 
-    def __init__(self, error_channels: int = 3, image_channels: int = 3, channels: int = 32):
+    def __init__(self, *, error_channels: int = 3, image_channels: int = 3, channels: int = 32):
         super().__init__()
         self.conv1 = _conv_bn_lrelu(error_channels + image_channels, 16)
         self.conv2 = _conv_bn_lrelu(1, 16)
         self.conv_start = _bnrelu(32, channels, 1, 2)
-        self.RefinementBlock = SimpleUNet(channels)
+        self.RefinementBlock = SimpleUNet(channels=channels)
         self.LFE = nn.Sequential(nn.Conv2d(channels, channels * 2, 1), nn.ReLU(),
                                  nn.Conv2d(channels * 2, channels, 1), nn.Sigmoid())
         self.LMC = nn.Sequential(nn.Conv2d(channels, channels, 3, padding=1),

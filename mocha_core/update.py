@@ -8,6 +8,8 @@
   separate cell state (initialised to the initial h, like upstream) for new training.
 * :class:`MultiLevelGRUUpdate`: RAFT-Stereo/IGEV's 3-level ConvGRU (IGEV-MVS uses it).
 
+:func:`build_update` picks one by name (the heads' ``update`` config field).
+
 Level order everywhere: index 0 = 1/4, 1 = 1/8, 2 = 1/16; the update runs 1/16 -> 1/8 -> 1/4.
 
 The gate convolutions that read the same input (the LSTM's four, the GRU's z and r) run as one
@@ -24,7 +26,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 __all__ = ["pool2x", "interp", "stacked_conv", "Mogrifier", "ConvLSTMCell", "ConvGRU", "BasicMotionEncoder", "DispHead",
-           "MultiLevelLSTMUpdate", "MultiLevelGRUUpdate"]
+           "MultiLevelLSTMUpdate", "MultiLevelGRUUpdate", "UPDATE_KINDS", "update_gates", "build_update"]
 
 
 def pool2x(x: torch.Tensor) -> torch.Tensor:
@@ -57,7 +59,7 @@ class Mogrifier(nn.Module):
     """Convolutional Mogrifier (Melis et al. 2020): alternately ``x <- 2 sigmoid(Q h) x`` (even steps)
     and ``h <- 2 sigmoid(R x) h`` (odd steps), ``iters`` steps. x, h: ``B x C x H x W``."""
 
-    def __init__(self, dim: int, iters: int = 5, kernel_size: int = 3):
+    def __init__(self, dim: int, *, iters: int = 5, kernel_size: int = 3):
         super().__init__()
         self.iters = iters
         self.Q = nn.Conv2d(dim, dim, kernel_size, padding=kernel_size // 2)
@@ -80,7 +82,7 @@ class ConvLSTMCell(nn.Module):
     was built (``mogrifier=True``) and acts on h only inside the gates; ``c`` is used as given.
     """
 
-    def __init__(self, hidden_dim: int, input_dim: int, kernel_size: int = 3, mogrifier: bool = False,
+    def __init__(self, *, hidden_dim: int, input_dim: int, kernel_size: int = 3, mogrifier: bool = False,
                  fuse_gates: bool = True):
         super().__init__()
         self.fuse_gates = fuse_gates
@@ -115,7 +117,7 @@ class ConvLSTMCell(nn.Module):
 class ConvGRU(nn.Module):
     """ConvGRU with context biases (RAFT-Stereo): ``forward(h, c_z, c_r, c_q, *xs) -> h'``, ``B x hidden x H x W``."""
 
-    def __init__(self, hidden_dim: int, input_dim: int, kernel_size: int = 3, fuse_gates: bool = True):
+    def __init__(self, *, hidden_dim: int, input_dim: int, kernel_size: int = 3, fuse_gates: bool = True):
         super().__init__()
         self.fuse_gates = fuse_gates
         ch = hidden_dim + input_dim
@@ -140,7 +142,7 @@ class BasicMotionEncoder(nn.Module):
     ``forward(disp: B x 1 x H x W, corr: B x corr_channels x H x W) -> B x out_dim x H x W``.
     """
 
-    def __init__(self, corr_channels: int, out_dim: int = 128):
+    def __init__(self, corr_channels: int, *, out_dim: int = 128):
         super().__init__()
         self.convc1 = nn.Conv2d(corr_channels, 64, 1, padding=0)
         self.convc2 = nn.Conv2d(64, 64, 3, padding=1)
@@ -158,7 +160,7 @@ class BasicMotionEncoder(nn.Module):
 class DispHead(nn.Module):
     """``conv2(relu(conv1(h)))``, 3x3 convs: ``B x in x H x W -> B x out x H x W``."""
 
-    def __init__(self, input_dim: int = 128, hidden_dim: int = 256, output_dim: int = 1):
+    def __init__(self, *, input_dim: int = 128, hidden_dim: int = 256, output_dim: int = 1):
         super().__init__()
         self.conv1 = nn.Conv2d(input_dim, hidden_dim, 3, padding=1)
         self.conv2 = nn.Conv2d(hidden_dim, output_dim, 3, padding=1)
@@ -169,7 +171,7 @@ class DispHead(nn.Module):
 
 class _MultiLevelBase(nn.Module):
     def _heads(self, hidden_dims, mask_channels: int):
-        self.disp_head = DispHead(hidden_dims[0], hidden_dim=256, output_dim=1)
+        self.disp_head = DispHead(input_dim=hidden_dims[0], hidden_dim=256, output_dim=1)
         self.mask_feat_4 = nn.Sequential(nn.Conv2d(hidden_dims[0], mask_channels, 3, padding=1), nn.ReLU())
 
     def _mask(self, h4: torch.Tensor, need: bool) -> torch.Tensor | None:
@@ -193,15 +195,17 @@ class MultiLevelLSTMUpdate(_MultiLevelBase):
     ``need_mask=False`` (iterations whose estimate is not upsampled).
     """
 
-    def __init__(self, hidden_dims=(128, 128, 128), corr_channels: int = 162, cell_aliasing: bool = True,
+    n_gates = 4  # (b_i, b_f, b_c, b_o) per level
+
+    def __init__(self, *, hidden_dims=(128, 128, 128), corr_channels: int = 162, cell_aliasing: bool = True,
                  mask_channels: int = 32):
         super().__init__()
         h4, h8, h16 = hidden_dims
         self.cell_aliasing = cell_aliasing
-        self.encoder = BasicMotionEncoder(corr_channels, 128)
-        self.lstm04 = ConvLSTMCell(h4, 128 + h8)
-        self.lstm08 = ConvLSTMCell(h8, h4 + h16)
-        self.lstm16 = ConvLSTMCell(h16, h8, mogrifier=(h16 == h8))
+        self.encoder = BasicMotionEncoder(corr_channels, out_dim=128)
+        self.lstm04 = ConvLSTMCell(hidden_dim=h4, input_dim=128 + h8)
+        self.lstm08 = ConvLSTMCell(hidden_dim=h8, input_dim=h4 + h16)
+        self.lstm16 = ConvLSTMCell(hidden_dim=h16, input_dim=h8, mogrifier=(h16 == h8))
         self._heads(hidden_dims, mask_channels)
 
     def init_state(self, hidden: list[torch.Tensor]) -> dict[str, list[torch.Tensor]]:
@@ -227,14 +231,16 @@ class MultiLevelGRUUpdate(_MultiLevelBase):
     state ``{"h": [h4, h8, h16]}``.
     """
 
-    def __init__(self, hidden_dims=(128, 128, 128), corr_channels: int = 162, mask_channels: int = 32,
+    n_gates = 3  # (c_z, c_r, c_q) per level
+
+    def __init__(self, *, hidden_dims=(128, 128, 128), corr_channels: int = 162, mask_channels: int = 32,
                  motion_dim: int = 128):
         super().__init__()
         h4, h8, h16 = hidden_dims
-        self.encoder = BasicMotionEncoder(corr_channels, motion_dim)
-        self.gru04 = ConvGRU(h4, motion_dim + h8)
-        self.gru08 = ConvGRU(h8, h4 + h16)
-        self.gru16 = ConvGRU(h16, h8)
+        self.encoder = BasicMotionEncoder(corr_channels, out_dim=motion_dim)
+        self.gru04 = ConvGRU(hidden_dim=h4, input_dim=motion_dim + h8)
+        self.gru08 = ConvGRU(hidden_dim=h8, input_dim=h4 + h16)
+        self.gru16 = ConvGRU(hidden_dim=h16, input_dim=h8)
         self._heads(hidden_dims, mask_channels)
 
     def init_state(self, hidden: list[torch.Tensor]) -> dict[str, list[torch.Tensor]]:
@@ -247,3 +253,38 @@ class MultiLevelGRUUpdate(_MultiLevelBase):
         motion = self.encoder(disp, corr)
         h[0] = self.gru04(h[0], *gates[0], motion, interp(h[1], h[0]))
         return {"h": h}, self._mask(h[0], need_mask), self.disp_head(h[0])
+
+
+UPDATE_KINDS = {"lstm": MultiLevelLSTMUpdate, "gru": MultiLevelGRUUpdate}
+
+
+def _update_class(kind: str) -> type[MultiLevelLSTMUpdate] | type[MultiLevelGRUUpdate]:
+    if kind not in UPDATE_KINDS:
+        raise ValueError(f"unknown update operator {kind!r}; expected one of {list(UPDATE_KINDS)}")
+    return UPDATE_KINDS[kind]
+
+
+def update_gates(kind: str) -> int:
+    """Context biases per level that update operator ``kind`` takes (LSTM 4, GRU 3).
+
+    >>> update_gates("lstm"), update_gates("gru")
+    (4, 3)
+    """
+    return _update_class(kind).n_gates
+
+
+def build_update(*, kind: str, hidden_dims, corr_channels: int, cell_aliasing: bool = False,
+                 mask_channels: int = 32) -> MultiLevelLSTMUpdate | MultiLevelGRUUpdate:
+    """The update operator of a head: ``"lstm"`` (MoCha) or ``"gru"`` (IGEV).
+
+    ``cell_aliasing``: the LSTM's upstream state aliasing (see :class:`MultiLevelLSTMUpdate`); the GRU
+    has no cell state and ignores it.
+
+    >>> type(build_update(kind="gru", hidden_dims=(8, 8, 8), corr_channels=18)).__name__
+    'MultiLevelGRUUpdate'
+    """
+    cls = _update_class(kind)
+    if cls is MultiLevelGRUUpdate:
+        return cls(hidden_dims=hidden_dims, corr_channels=corr_channels, mask_channels=mask_channels)
+    return cls(hidden_dims=hidden_dims, corr_channels=corr_channels, cell_aliasing=cell_aliasing,
+               mask_channels=mask_channels)

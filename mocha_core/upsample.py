@@ -41,19 +41,20 @@ class ContextUpsampler(nn.Module):
     concat stem, 3x3) then a 4x4 s2 transposed conv to 9 taps, softmax.
 
     ``forward(low, mask_feat, stem_2x, scale=4)``: ``low: B x 1 x H/4 x W/4``, ``mask_feat: B x Cm x H/4 x W/4``,
-    ``stem_2x: B x Cs x H/2 x W/2`` -> ``B x 1 x H x W`` (``low * scale`` upsampled).
+    ``stem_2x: B x Cs x H/2 x W/2`` -> ``B x 1 x H x W`` (``low * scale`` upsampled; ``scale=1`` for an
+    estimate that does not scale with the resolution, such as a hypothesis index); with
+    ``return_logits=True`` also the ``B x 9 x H x W`` weights before the softmax.
 
     Official names: ``conv2x`` is MoCha's ``spx_2_gru`` and ``head`` its ``spx_gru``.
     """
 
-    def __init__(self, mask_channels: int = 32, stem_channels: int = 32, norm: str = "batch"):
+    def __init__(self, *, mask_channels: int = 32, stem_channels: int = 32, norm: str = "batch"):
         super().__init__()
         self.conv2x = Conv2x(mask_channels, stem_channels, deconv=True, norm=norm)
         self.head = nn.Sequential(nn.ConvTranspose2d(2 * stem_channels, 9, 4, 2, 1))
 
-    def weights(self, mask_feat: torch.Tensor, stem_2x: torch.Tensor) -> torch.Tensor:
-        """``B x 9 x H x W`` convex weights."""
-        return F.softmax(self.head(self.conv2x(mask_feat, stem_2x)), 1)
-
-    def forward(self, low: torch.Tensor, mask_feat: torch.Tensor, stem_2x: torch.Tensor, scale: float = 4.0):
-        return context_upsample(low * scale, self.weights(mask_feat, stem_2x)).unsqueeze(1)
+    def forward(self, low: torch.Tensor, mask_feat: torch.Tensor, stem_2x: torch.Tensor, scale: float = 4.0,
+                return_logits: bool = False):
+        logits = self.head(self.conv2x(mask_feat, stem_2x))  # B x 9 x H x W
+        up = context_upsample(low * scale, F.softmax(logits, 1)).unsqueeze(1)
+        return (up, logits) if return_logits else up

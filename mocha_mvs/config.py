@@ -7,6 +7,8 @@ Generic: any (nested) dataclass works, so the stereo, MVS and training configs s
   accepted ones; values are checked against the field types (int, float, bool, str, tuples, Literal,
   nested dataclasses, Optional).
 * Override values are parsed as YAML scalars/flow sequences (``a=[1,2]``, ``b=true``), never ``eval``.
+* A renamed field keeps loading under its old name: a config class lists ``RENAMED = {old: new}``
+  (a ``ClassVar``), and files, overrides and embedded checkpoint configs may use either name (not both).
 * :func:`resolve_iters`: the update iterations of one call, given or the head config's ``iters``.
 """
 
@@ -22,7 +24,8 @@ import yaml
 
 from mocha_mvs.errors import MochaFormatError, MochaInputError
 
-__all__ = ["load_config", "config_from_dict", "config_to_dict", "apply_overrides", "check_iters", "resolve_iters"]
+__all__ = ["load_config", "config_from_dict", "config_to_dict", "apply_overrides", "current_keys", "check_iters",
+           "resolve_iters"]
 
 T = TypeVar("T")
 
@@ -35,14 +38,13 @@ def _convert(value: Any, tp: Any, where: str, path: str):
         args = get_args(tp)
         if value is None and type(None) in args:
             return None
-        errors = []
         for a in args:
             if a is type(None):
                 continue
             try:
                 return _convert(value, a, where, path)
-            except MochaFormatError as e:
-                errors.append(e.reason)
+            except MochaFormatError:
+                pass
         raise MochaFormatError(path, f"{where}: {value!r} does not fit {tp}")
     if origin is Literal:
         if value not in get_args(tp):
@@ -89,10 +91,44 @@ def _hints(cls) -> dict[str, Any]:
     return typing.get_type_hints(cls)
 
 
+def current_keys(cls, data: dict, path: str = "<config>", prefix: str = "") -> dict:
+    """``data`` with the old names of ``cls``'s renamed fields (``cls.RENAMED``) replaced by today's, in place
+    of the old key; only the top level (nested sections are renamed as they are built).
+
+    >>> class C:
+    ...     RENAMED = {"old": "new"}
+    >>> current_keys(C, {"a": 0, "old": 1})
+    {'a': 0, 'new': 1}
+    """
+    renamed = getattr(cls, "RENAMED", None) or {}
+    if not renamed:
+        return data
+    out = {}
+    for key, value in data.items():
+        new = renamed.get(key, key)
+        if new in out or (new != key and new in data):
+            raise MochaFormatError(path, f"{prefix}{key!r} is the old name of {prefix}{new!r}; give only one of them")
+        out[new] = value
+    return out
+
+
+def _current_dotted_key(cls, dotted: str) -> str:
+    """An override's dotted key with each renamed part (of the dataclass sections along it) in today's name."""
+    parts = []
+    for part in dotted.split("."):
+        if cls is not None and dataclasses.is_dataclass(cls):
+            part = (getattr(cls, "RENAMED", None) or {}).get(part, part)
+            hint = _hints(cls).get(part)
+            cls = hint if dataclasses.is_dataclass(hint) else None
+        parts.append(part)
+    return ".".join(parts)
+
+
 def config_from_dict(cls: type[T], data: dict, path: str = "<config>", prefix: str = "") -> T:
     """Build dataclass ``cls`` from a (nested) dict; missing keys keep their defaults."""
     if not isinstance(data, dict):
         raise MochaFormatError(path, f"expected a mapping at the top level, got {type(data).__name__}")
+    data = current_keys(cls, data, path, prefix)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     hints = _hints(cls)
     unknown = [k for k in data if k not in fields]
@@ -137,7 +173,7 @@ def apply_overrides(cls: type[T], cfg: T, overrides: list[str] | None, source: s
             value = yaml.safe_load(raw) if raw.strip() else ""
         except yaml.YAMLError as e:
             raise MochaInputError(f"override {item!r}: cannot parse the value ({e.__class__.__name__})") from e
-        _set_nested(data, key.strip(), value)
+        _set_nested(data, _current_dotted_key(cls, key.strip()), value)
     return config_from_dict(cls, data, source)
 
 

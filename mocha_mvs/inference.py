@@ -35,7 +35,7 @@ import torch
 
 from mocha_mvs.config import check_iters, resolve_iters
 from mocha_mvs.errors import MochaInputError
-from mocha_mvs.mvs import DIVISOR
+from mocha_mvs.heads import DIVISOR
 
 __all__ = ["MVSRun", "StereoRun", "run_mvs", "run_stereo", "mvs_output_paths", "target_size"]
 
@@ -199,8 +199,8 @@ def run_mvs(model, scan, out: str | os.PathLike, *, views: int = 5, iters: int |
         with torch.inference_mode():
             pred = model(item["images"][None], item["intrinsics"][None], item["cam_T_world"][None],
                          item["depth_min"][None].double(), item["depth_max"][None].double(), iters=iters)
-        depth = pred["depth"][0, 0].numpy()
-        conf = pred["confidence"][0, 0].numpy()
+        depth = pred.depth[0, 0].numpy()
+        conf = pred.confidence[0, 0].numpy()
         lo, hi = float(item["depth_min"]), float(item["depth_max"])
         paths = mvs_output_paths(out, ref)
         write_pfm(paths["depth"], depth)
@@ -248,5 +248,5 @@ def run_stereo(model, left, right, *, iters: int | None = None) -> StereoRun:
 
     t0 = time.perf_counter()
     with torch.inference_mode():
-        disp = model(to_tensor(left), to_tensor(right), iters=iters)[0, 0].numpy()
+        disp = model(to_tensor(left), to_tensor(right), iters=iters).estimate[0, 0].numpy()
     return StereoRun(disparity=disp, iters=iters, seconds=time.perf_counter() - t0)

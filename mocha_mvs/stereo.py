@@ -13,7 +13,6 @@ extra pixel at the bottom/right, as upstream's ``InputPadder``) and the output i
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import Literal
 
@@ -27,47 +26,42 @@ from mocha_core.layers import ConvNormAct, FeatureAtt
 from mocha_core.lookup import CombinedGeoEncodingVolume
 from mocha_core.motif import MotifChannelAttention
 from mocha_core.remp import REMP
-from mocha_core.update import MultiLevelGRUUpdate, MultiLevelLSTMUpdate
+from mocha_core.update import build_update, update_gates
 from mocha_core.upsample import ContextUpsampler
 from mocha_core.volumes import build_gwc_volume
 from mocha_mvs.errors import MochaInputError
+from mocha_mvs.heads import DIVISOR, NO_RECORDER, HeadConfig, HeadOutput, Recorder
 
 __all__ = ["StereoConfig", "MochaStereo", "build_stereo", "pad_to_multiple", "unpad", "official_disp_warp"]
 
-DIVISOR = 32
 
-
-@dataclass(frozen=True)
-class StereoConfig:
-    """Architecture and inference settings of the stereo head (see ``configs/stereo/*.yaml``).
+@dataclass(frozen=True, kw_only=True)
+class StereoConfig(HeadConfig):
+    """Architecture and inference settings of the stereo head (see ``configs/stereo/*.yaml``); the fields
+    both heads have are described in :class:`~mocha_mvs.heads.HeadConfig`.
 
     ``mca_variant``: ``"v1.1"`` (repository code) or ``"v1.0"`` (released checkpoint layout).
+    ``max_disp``: the disparity range of the correlation volume (pixels at full resolution);
+    ``gwc_groups``: its correlation groups. ``context_widths``: the context network's widths.
     ``update``: ``"lstm"`` (MoCha) or ``"gru"`` (IGEV). ``cell_aliasing``: upstream's LSTM state bug
     (keep true for official weights). ``remp_negate_input``: the 2024-07-04 REMP that negated the
     disparity at its input (false = current code, the fixtures' form).
     """
 
     head: Literal["mocha_stereo"] = "mocha_stereo"
-    mca_variant: Literal["v1.0", "v1.1"] = "v1.1"
     backbone: Literal["tf_efficientnetv2_l", "small"] = "tf_efficientnetv2_l"
-    backbone_channels: tuple[int, ...] | None = None
     freeze_backbone: bool = True
-    max_disp: int = 192
-    gwc_groups: int = 8
     match_channels: int = 96
-    stem2_channels: int = 32
     stem4_channels: int = 128
-    mca_windows: int = 4
-    hidden_dims: tuple[int, int, int] = (128, 128, 128)
-    context_widths: tuple[int, int, int] = (64, 96, 128)
-    corr_levels: int = 2
-    corr_radius: int = 4
     update: Literal["lstm", "gru"] = "lstm"
     cell_aliasing: bool = True
     remp: bool = True
-    remp_negate_input: bool = False
     iters: int = 16
-    notes: str = ""
+    mca_variant: Literal["v1.0", "v1.1"] = "v1.1"
+    max_disp: int = 192
+    gwc_groups: int = 8
+    context_widths: tuple[int, int, int] = (64, 96, 128)
+    remp_negate_input: bool = False
 
     @property
     def corr_channels(self) -> int:
@@ -116,14 +110,18 @@ def official_disp_warp(img: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
 
 
 class MochaStereo(nn.Module):
-    """MoCha-Stereo. ``forward(left, right, iters=None, test_mode=True, intermediates=None)``.
+    """MoCha-Stereo. ``forward(left, right, iters=None, test_mode=True, recorder=NO_RECORDER)``.
 
     Args:
         left, right: ``B x 3 x H x W`` in [0, 255] (any H, W; padded internally to /32).
         iters: update iterations (default ``config.iters``).
-        test_mode: True returns the final disparity ``B x 1 x H x W``; False returns
-            ``(init_disp_up, [per-iteration full-res disparities])`` for training (REMP on the last).
-        intermediates: a dict to fill with the recorded stages (names as in the reference fixtures).
+        test_mode: True upsamples only the final disparity; False also the initial one and every
+            iteration's (training; REMP on the last).
+        recorder: receives the intermediate stages (names as in the reference fixtures).
+
+    Returns:
+        :class:`~mocha_mvs.heads.HeadOutput`: ``estimate`` the disparity ``B x 1 x H x W`` (pixels) and,
+        with ``test_mode=False``, ``initial`` and ``iterations`` for the loss.
     """
 
     def __init__(self, config: StereoConfig):
@@ -136,34 +134,35 @@ class MochaStereo(nn.Module):
         if cfg.match_channels % cfg.gwc_groups:
             raise MochaInputError(f"match_channels {cfg.match_channels} is not divisible by "
                                   f"gwc_groups {cfg.gwc_groups}")
-        self.feature = Feature(cfg.backbone, cfg.backbone_channels, cfg.freeze_backbone)
+        self.feature = Feature(cfg.backbone, backbone_channels=cfg.backbone_channels,
+                               freeze_backbone=cfg.freeze_backbone)
         c4, c8, c16, c32 = self.feature.channels
         cat4 = c4 + cfg.stem4_channels
         self.stem_2 = in_stem(3, cfg.stem2_channels)
         self.stem_4 = in_stem(cfg.stem2_channels, cfg.stem4_channels)
         self.match = MatchingDescriptor(cat4, cfg.match_channels)
-        self.corr_stem = ConvNormAct(cfg.gwc_groups, cfg.gwc_groups, 3, 1, 1, dim=3, norm="batch")
-        self.corr_feature_att = FeatureAtt(cfg.gwc_groups, cat4)
-        # The 1/4 MCA output is never read by the hourglass upstream, so that branch is not built.
-        self.mccv = MotifChannelAttention({"8x": c8, "16x": c16}, cfg.mca_variant, cfg.mca_windows)
-        self.cost_agg = Hourglass3D(cfg.gwc_groups, (c8, c16, c32), cfg.gwc_groups)
+        self.corr_stem = ConvNormAct(cfg.gwc_groups, cfg.gwc_groups, 3, stride=1, padding=1, dim=3, norm="batch")
+        self.corr_feature_att = FeatureAtt(cv_channels=cfg.gwc_groups, feat_channels=cat4)
+        # MCA's motif channels and their CAMP projection at 1/8 and 1/16, which guide the hourglass
+        # (upstream's module "mccv", the state-dict prefix). The 1/4 output is never read by the
+        # hourglass upstream, so that branch is not built.
+        self.mccv = MotifChannelAttention({"8x": c8, "16x": c16}, variant=cfg.mca_variant, windows=cfg.mca_windows)
+        self.cost_agg = Hourglass3D(in_channels=cfg.gwc_groups, guide_channels=(c8, c16, c32),
+                                    out_channels=cfg.gwc_groups)
         self.classifier = nn.Conv3d(cfg.gwc_groups, 1, 3, 1, 1, bias=False)
         # Training-only upsampler of the initial disparity (spx_4 -> spx_2 -> spx upstream).
         self.spx_4 = in_stem(cat4, 24, stride=1)
-        self.init_upsampler = ContextUpsampler(24, cfg.stem2_channels, norm="instance")
+        self.init_upsampler = ContextUpsampler(mask_channels=24, stem_channels=cfg.stem2_channels, norm="instance")
         h4, h8, h16 = cfg.hidden_dims
         # Upstream orders the context heads (1/16, 1/8, 1/4).
         self.cnet = ContextNetwork(out_dims=((h16, h8, h4), (h16, h8, h4)), norm="batch", downsample=2, num_levels=3,
                                    widths=cfg.context_widths)
-        n_gates = 4 if cfg.update == "lstm" else 3
-        self.n_gates = n_gates
+        n_gates = update_gates(cfg.update)
         self.context_zqr_convs = nn.ModuleList(nn.Conv2d(d, d * n_gates, 3, padding=1) for d in cfg.hidden_dims)
-        if cfg.update == "lstm":
-            self.update_block = MultiLevelLSTMUpdate(cfg.hidden_dims, cfg.corr_channels, cfg.cell_aliasing)
-        else:
-            self.update_block = MultiLevelGRUUpdate(cfg.hidden_dims, cfg.corr_channels)
-        self.upsampler = ContextUpsampler(32, cfg.stem2_channels, norm="batch")
-        self.REMP = REMP(3, 3, 32) if cfg.remp else None
+        self.update_block = build_update(kind=cfg.update, hidden_dims=cfg.hidden_dims, corr_channels=cfg.corr_channels,
+                                         cell_aliasing=cfg.cell_aliasing)
+        self.upsampler = ContextUpsampler(mask_channels=32, stem_channels=cfg.stem2_channels, norm="batch")
+        self.REMP = REMP(error_channels=3, image_channels=3, channels=32) if cfg.remp else None
 
     def freeze_bn(self) -> None:
         """Put every 2-D BatchNorm in eval mode (upstream training does this; BN3d keeps training)."""
@@ -171,23 +170,21 @@ class MochaStereo(nn.Module):
             if isinstance(m, nn.BatchNorm2d):
                 m.eval()
 
-    def _refine(self, disp_up: torch.Tensor, left_n: torch.Tensor, right_n: torch.Tensor, rec: dict | None):
+    def _refine(self, disp_up: torch.Tensor, left_n: torch.Tensor, right_n: torch.Tensor, recorder: Recorder):
         d = -disp_up if self.config.remp_negate_input else disp_up
         error = official_disp_warp(right_n, d) - left_n  # B x 3 x H x W
         correction, r = self.REMP(d, error, left_n, return_residual=True)
-        if rec is not None:
-            rec["remp_r"] = r
+        recorder.record("remp_r", r)
         return disp_up + correction
 
     def forward(self, left: torch.Tensor, right: torch.Tensor, iters: int | None = None, test_mode: bool = True,
-                intermediates: dict | None = None):
+                recorder: Recorder = NO_RECORDER) -> HeadOutput:
         if left.dim() != 4 or left.shape[1] != 3 or left.shape != right.shape:
             raise MochaInputError(f"stereo input: expected two B x 3 x H x W images of one size, got "
                                   f"{tuple(left.shape)} and {tuple(right.shape)}")
         iters = self.config.iters if iters is None else iters
         if iters < 1:
             raise MochaInputError(f"iters must be >= 1, got {iters}")
-        rec = intermediates
         left, pads = pad_to_multiple(left)
         right, _ = pad_to_multiple(right)
         left_n = 2 * (left / 255.0) - 1.0
@@ -208,63 +205,51 @@ class MochaStereo(nn.Module):
         d4 = self.config.max_disp // 4
         gwc = build_gwc_volume(match_left, match_right, d4, self.config.gwc_groups)  # B x G x D x H/4 x W/4
         gwc = self.corr_feature_att(self.corr_stem(gwc), fl0)
-        mca = self.mccv({"8x": fl[1], "16x": fl[2]}, {"8x": fr[1], "16x": fr[2]})
-        geo = self.cost_agg(gwc, [mca["8x"], mca["16x"], fl[3]])  # B x G x D x H/4 x W/4
+        motif = self.mccv({"8x": fl[1], "16x": fl[2]}, {"8x": fr[1], "16x": fr[2]})
+        geo = self.cost_agg(gwc, [motif["8x"], motif["16x"], fl[3]])  # B x G x D x H/4 x W/4
         prob = F.softmax(self.classifier(geo).squeeze(1), dim=1)  # B x D x H/4 x W/4
         disp_values = torch.arange(d4, device=prob.device, dtype=prob.dtype).view(1, d4, 1, 1)
         disp = (prob * disp_values).sum(1, keepdim=True)  # B x 1 x H/4 x W/4
-        if rec is not None:
-            rec.update(feat_left_cat0=fl0, feat_left_1=fl[1], feat_left_2=fl[2], feat_left_3=fl[3],
-                       match_left=match_left, match_right=match_right, gwc_att=gwc, mca_1=mca["8x"],
-                       mca_2=mca["16x"], geo_G=geo, d0=disp)
+        recorder.record_many("", feat_left_cat0=fl0, feat_left_1=fl[1], feat_left_2=fl[2], feat_left_3=fl[3],
+                             match_left=match_left, match_right=match_right, gwc_att=gwc, mca_1=motif["8x"],
+                             mca_2=motif["16x"], geo_G=geo, d0=disp)
 
         init_up = None
         if not test_mode:
-            init_up = self.init_upsampler(disp, self.spx_4(fl0), stem_2x)
+            init_up = unpad(self.init_upsampler(disp, self.spx_4(fl0), stem_2x), pads)
 
         cnet = self.cnet(left_n)
         hidden = [torch.tanh(x[0]) for x in cnet]
-        gates = [list(conv(torch.relu(x[1])).split(conv.out_channels // self.n_gates, dim=1))
+        gates = [list(conv(torch.relu(x[1])).split(conv.out_channels // self.update_block.n_gates, dim=1))
                  for x, conv in zip(cnet, self.context_zqr_convs)]
         state = self.update_block.init_state(hidden)
-        lookup = CombinedGeoEncodingVolume(match_left, match_right, geo, self.config.corr_levels,
-                                           self.config.corr_radius)
+        lookup = CombinedGeoEncodingVolume(match_left, match_right, geo, levels=self.config.corr_levels,
+                                           radius=self.config.corr_radius)
 
-        preds = []
-        disp_iters = []
+        iterations = []
         disp_up = None
         for t in range(iters):
             disp = disp.detach()
             corr = lookup(disp)  # B x corr_channels x H/4 x W/4
-            if rec is not None and t == 0:
-                rec["geo_feat_it1"] = corr
+            if t == 0:
+                recorder.record("geo_feat_it1", corr)
             last = t == iters - 1
             state, mask_feat, delta = self.update_block(state, gates, corr, disp, need_mask=last or not test_mode)
             disp = disp + delta
-            disp_iters.append(disp)
+            recorder.append("disp_q_iters", disp, dim=0)
             if test_mode and not last:
                 continue
             disp_up = self.upsampler(disp, mask_feat, stem_2x)
             if last:
-                if rec is not None:
-                    rec["pre_remp"] = disp_up
+                recorder.record("pre_remp", disp_up)
                 if self.REMP is not None:
-                    disp_up = self._refine(disp_up, left_n, right_n, rec)
-            preds.append(unpad(disp_up, pads))
-        if rec is not None:
-            rec["disp_q_iters"] = torch.stack(disp_iters)
-            rec["final"] = disp_up
-        if test_mode:
-            return preds[-1]
-        return unpad(init_up, pads), preds
+                    disp_up = self._refine(disp_up, left_n, right_n, recorder)
+                recorder.record("final", disp_up)
+            if not test_mode:
+                iterations.append(unpad(disp_up, pads))
+        return HeadOutput(estimate=unpad(disp_up, pads), initial=init_up, iterations=iterations)
 
 
 def build_stereo(config: StereoConfig) -> MochaStereo:
     """Build the head from its config (the only way the architecture is chosen)."""
     return MochaStereo(config)
-
-
-def config_replace(config: StereoConfig, **changes) -> StereoConfig:
-    """``dataclasses.replace`` for configs (kept here so callers need not import dataclasses)."""
-    return dataclasses.replace(config, **changes)
-

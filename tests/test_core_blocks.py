@@ -64,7 +64,7 @@ def test_combined_lookup_equals_grid_sample_reference():
     ml, mr = torch.randn(b, 6, h, w, dtype=torch.float64), torch.randn(b, 6, h, w, dtype=torch.float64)
     geo = torch.randn(b, c, d, h, w, dtype=torch.float64)
     disp = torch.rand(b, 1, h, w, dtype=torch.float64) * 8
-    out = CombinedGeoEncodingVolume(ml, mr, geo, 2, r)  # computes in float32, as upstream
+    out = CombinedGeoEncodingVolume(ml, mr, geo, levels=2, radius=r)  # computes in float32, as upstream
     # Reference: IGEV's formulation with grid_sample on B*H*W x C x 1 x L rows.
     gv = geo.permute(0, 3, 4, 1, 2).reshape(b * h * w, c, 1, d)
     corr = torch.einsum("bcyx,bcyz->byxz", ml, mr).reshape(b * h * w, 1, 1, w)
@@ -103,9 +103,9 @@ def test_remp_output_is_min_of_d_and_minus_r():
 
 def test_lstm_cell_aliasing_versus_textbook():
     torch.manual_seed(1)
-    upd = MultiLevelLSTMUpdate((8, 8, 8), corr_channels=5).eval()
+    upd = MultiLevelLSTMUpdate(hidden_dims=(8, 8, 8), corr_channels=5).eval()
     torch.manual_seed(1)
-    txt = MultiLevelLSTMUpdate((8, 8, 8), corr_channels=5, cell_aliasing=False).eval()
+    txt = MultiLevelLSTMUpdate(hidden_dims=(8, 8, 8), corr_channels=5, cell_aliasing=False).eval()
     txt.load_state_dict(upd.state_dict())
     hidden = [torch.tanh(torch.randn(1, 8, 16 // 2 ** i, 24 // 2 ** i)) for i in range(3)]
     gates = [list(torch.randn(4, 1, 8, 16 // 2 ** i, 24 // 2 ** i)) for i in range(3)]
@@ -124,7 +124,7 @@ def test_lstm_cell_aliasing_versus_textbook():
 
 
 def test_lstm_cell_uses_unmogrified_cell_state():
-    cell = ConvLSTMCell(4, 4, mogrifier=True)
+    cell = ConvLSTMCell(hidden_dim=4, input_dim=4, mogrifier=True)
     h, x = torch.randn(1, 4, 5, 5), torch.randn(1, 4, 5, 5)
     b = [torch.zeros(1, 4, 5, 5)] * 4
     c_new, _ = cell(h, h, *b, x)
@@ -139,7 +139,10 @@ def test_stacked_gate_convs_equal_one_conv_per_gate(kind):
     """The fused gate path (one conv over stacked weights) against the plain conv-per-gate reference,
     forward and backward, with odd sizes; parameters keep their per-gate names (checkpoints unchanged)."""
     torch.manual_seed(0)
-    cell = ConvGRU(6, 10) if kind == "gru" else ConvLSTMCell(6, 6, mogrifier=True)
+    if kind == "gru":
+        cell = ConvGRU(hidden_dim=6, input_dim=10)
+    else:
+        cell = ConvLSTMCell(hidden_dim=6, input_dim=6, mogrifier=True)
     n_bias = 3 if kind == "gru" else 4
     h = torch.randn(2, 6, 7, 9, requires_grad=True)
     xs = [torch.randn(2, 5, 7, 9), torch.randn(2, 5 if kind == "gru" else 1, 7, 9)]
@@ -162,7 +165,7 @@ def test_stacked_gate_convs_equal_one_conv_per_gate(kind):
 
 
 def test_gru_update_shapes():
-    upd = MultiLevelGRUUpdate((8, 8, 8), corr_channels=36)
+    upd = MultiLevelGRUUpdate(hidden_dims=(8, 8, 8), corr_channels=36)
     hidden = [torch.zeros(2, 8, 16 // 2 ** i, 20 // 2 ** i) for i in range(3)]
     gates = [list(torch.zeros(3, 2, 8, 16 // 2 ** i, 20 // 2 ** i)) for i in range(3)]
     state, mask, delta = upd(upd.init_state(hidden), gates, torch.zeros(2, 36, 16, 20), torch.zeros(2, 1, 16, 20))
@@ -170,7 +173,7 @@ def test_gru_update_shapes():
 
 
 def test_hourglass_generic_guides_and_outputs():
-    hg = Hourglass3D(8, (64, 192, 160), out_channels=1).eval()
+    hg = Hourglass3D(in_channels=8, guide_channels=(64, 192, 160), out_channels=1).eval()
     x = torch.randn(1, 8, 16, 8, 16)
     guides = [torch.randn(1, 64, 4, 8), torch.randn(1, 192, 2, 4), torch.randn(1, 160, 1, 2)]
     assert hg(x, guides).shape == (1, 1, 16, 8, 16)
@@ -178,7 +181,7 @@ def test_hourglass_generic_guides_and_outputs():
 
 @pytest.mark.parametrize("variant", ["v1.0", "v1.1"])
 def test_mca_shapes_and_input_width(variant):
-    mca = MotifChannelAttention({"8x": 6, "16x": 10}, variant)
+    mca = MotifChannelAttention({"8x": 6, "16x": 10}, variant=variant)
     left = {"8x": torch.randn(1, 6, 8, 8), "16x": torch.randn(1, 10, 4, 4)}
     right = {k: torch.randn_like(v) for k, v in left.items()}
     out = mca(left, right if variant == "v1.1" else None)

@@ -22,6 +22,7 @@ from mocha_mvs.checkpoints import load_state_strict
 from mocha_mvs.cli import main
 from mocha_mvs.convert_igev_mvs import convert_igev_mvs
 from mocha_mvs.errors import MochaFormatError
+from mocha_mvs.heads import DictRecorder
 from mocha_mvs.mvs import MochaMVS
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
@@ -91,17 +92,16 @@ def test_igev_mvs_every_stage_timm_0_6(fixture, official_state, tmp_path):
     fx, meta = fixture
     torch.manual_seed(0)
     model = _model(official_state, tmp_path, timm_stem_act=True)
-    rec: dict = {}
+    recorder = DictRecorder()
     with torch.no_grad():
-        out = model(*_inputs(fx), iters=4, intermediates=rec)
-    rec["out_iters4/disp_up"] = out["index_norm"]
-    rec["out_iters4/depth"] = out["depth"]
+        out = model(*_inputs(fx), iters=4, recorder=recorder)
+    rec = {**recorder.values, "out_iters4/disp_up": out.estimate, "out_iters4/depth": out.depth}
     fixture_keys = {k for k in fx if not k.startswith(("input/", "timm054/", "out_iters1/"))}
     assert fixture_keys <= set(rec), f"stages not recorded: {sorted(fixture_keys - set(rec))}"
     assert _compare(rec, fx, meta) == []
     # IGEV-MVS's output is exactly its index / 63 converted with the float64 range.
-    assert torch.isfinite(out["confidence"]).all() and (out["confidence"] >= 0).all()
-    assert (out["confidence"] <= 1).all()
+    assert torch.isfinite(out.confidence).all() and (out.confidence >= 0).all()
+    assert (out.confidence <= 1).all()
 
 
 def test_igev_mvs_test_mode_one_iteration(fixture, official_state, tmp_path):
@@ -109,18 +109,17 @@ def test_igev_mvs_test_mode_one_iteration(fixture, official_state, tmp_path):
     model = _model(official_state, tmp_path, timm_stem_act=True)
     with torch.no_grad():
         out = model(*_inputs(fx), iters=1)
-    rec = {"out_iters1/disp_up": out["index_norm"], "out_iters1/depth": out["depth"]}
+    rec = {"out_iters1/disp_up": out.estimate, "out_iters1/depth": out.depth}
     assert _compare(rec, fx, meta) == []
 
 
 def test_igev_mvs_timm_0_5_4(fixture, official_state, tmp_path):
     fx, meta = fixture
     model = _model(official_state, tmp_path, timm_stem_act=False)
-    rec: dict = {}
+    recorder = DictRecorder()
     with torch.no_grad():
-        out = model(*_inputs(fx), iters=4, intermediates=rec)
-    rec["out_iters4/disp_up"] = out["index_norm"]
-    rec["out_iters4/depth"] = out["depth"]
+        out = model(*_inputs(fx), iters=4, recorder=recorder)
+    rec = {**recorder.values, "out_iters4/disp_up": out.estimate, "out_iters4/depth": out.depth}
     timm_keys = [k[len("timm054/"):] for k in fx if k.startswith("timm054/") and "out_iters1" not in k]
     assert set(timm_keys) <= set(rec)
     assert _compare({k: rec[k] for k in timm_keys}, fx, meta, prefix="timm054/") == []
@@ -155,6 +154,6 @@ def test_mocha_convert_command(official_state, tmp_path, capsys):
     assert main(["convert", "--from", "igev-mvs", "--timm", "0.5.4", str(src), str(out)]) == 0
     model = load_model(out)
     assert model.config.head == "mocha_mvs" and model.config.timm_stem_act is False and model.config.iters == 32
-    assert not (model.config.mca or model.config.camp or model.config.remp) and model.config.update == "gru"
+    assert not (model.config.mca or model.config.camp_volume or model.config.remp) and model.config.update == "gru"
     assert "IGEV-MVS" in capsys.readouterr().out
     assert main(["convert", "--from", "igev-mvs", str(tmp_path / "missing.ckpt"), str(out)]) == 2

@@ -11,10 +11,12 @@ import torch
 
 from mocha_core.geometry import plane_sweep_warp, relative_pose
 from mocha_core.plane_sweep import PixelViewWeight, ViewWeightedAggregation, plane_sweep_correlation
+from mocha_core.update import MultiLevelGRUUpdate, MultiLevelLSTMUpdate
 from mocha_core.volumes import groupwise_correlation
 from mocha_mvs import stereo
 from mocha_mvs.config import apply_overrides, load_config
 from mocha_mvs.errors import MochaInputError
+from mocha_mvs.heads import DictRecorder
 from mocha_mvs.mvs import MochaMVS, MVSConfig, confidence_from_volume, index_to_depth
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "mvs"
@@ -40,7 +42,7 @@ def test_yaml_configs_build():
     igev = load_config(MVSConfig, CONFIGS / "igev_mvs.yaml")
     assert igev == MVSConfig(iters=32)  # the defaults are IGEV-MVS
     full = load_config(MVSConfig, CONFIGS / "mocha_mvs.yaml")
-    assert (full.mca, full.camp, full.remp, full.update) == (True, True, True, "lstm")
+    assert (full.mca, full.camp_volume, full.remp, full.update) == (True, True, True, "lstm")
     with torch.device("meta"):
         n_igev = sum(p.numel() for p in MochaMVS(igev).parameters())
         n_full = sum(p.numel() for p in MochaMVS(full).parameters())
@@ -53,7 +55,7 @@ def test_yaml_configs_build():
 
 def test_ablation_switches_add_exactly_their_component():
     steps = [("mca", True, ("mccv.sw.8x.", "mccv.sw.16x.", "mccv.camp.8x.", "mccv.camp.16x.")),
-             ("camp", True, ("mccv.sw.4x.", "mccv.camp.4x.")),
+             ("camp_volume", True, ("mccv.sw.4x.", "mccv.camp.4x.")),
              ("remp", True, ("REMP.",))]
     cfg = load_config(MVSConfig, CONFIGS / "igev_mvs.yaml")
     with torch.device("meta"):
@@ -74,8 +76,8 @@ def test_one_implementation_of_each_block():
     mvs_model = MochaMVS(_tiny(remp=True))
     assert isinstance(mvs_model.mccv, stereo.MotifChannelAttention)
     assert isinstance(mvs_model.REMP, stereo.REMP)
-    assert isinstance(mvs_model.update_block, stereo.MultiLevelLSTMUpdate)
-    assert isinstance(MochaMVS(_tiny(update="gru")).update_block, stereo.MultiLevelGRUUpdate)
+    assert isinstance(mvs_model.update_block, MultiLevelLSTMUpdate)  # both heads build it with build_update
+    assert isinstance(MochaMVS(_tiny(update="gru")).update_block, MultiLevelGRUUpdate)
     assert isinstance(mvs_model.cost_agg, stereo.Hourglass3D)
 
 
@@ -86,24 +88,26 @@ def test_tiny_runs_finite(changes):
     images, K, E, lo, hi = _scene(h=32, w=64)
     with torch.no_grad():
         out = model(images, K, E, lo, hi)
-    for key in ("depth", "index_norm", "confidence"):
-        assert out[key].shape == (1, 1, 32, 64) and torch.isfinite(out[key]).all(), key
-    assert ((out["confidence"] >= 0) & (out["confidence"] <= 1)).all()
+    for key in ("depth", "estimate", "confidence"):
+        assert getattr(out, key).shape == (1, 1, 32, 64) and torch.isfinite(getattr(out, key)).all(), key
+    assert ((out.confidence >= 0) & (out.confidence <= 1)).all()
+    assert out.initial is None and out.iterations == []
     model.train()
     out = model(images[:, :2], K[:, :2], E[:, :2], lo, hi, test_mode=False)
-    assert len(out["index_norm_iters"]) == model.config.iters
-    assert out["init_index_norm"].shape == (1, 1, 32, 64)
-    loss = sum(x.abs().mean() for x in out["index_norm_iters"]) + out["init_index_norm"].abs().mean()
+    assert len(out.iterations) == model.config.iters
+    assert out.initial.shape == (1, 1, 32, 64)
+    torch.testing.assert_close(out.iterations[-1], out.estimate, rtol=0, atol=0)
+    loss = sum(x.abs().mean() for x in out.iterations) + out.initial.abs().mean()
     loss.backward()
     assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
 
 
-@pytest.mark.parametrize("switch,stage", [("mca", "gev/geo_volume"), ("camp", "gev/corr_feature_att"),
+@pytest.mark.parametrize("switch,stage", [("mca", "gev/geo_volume"), ("camp_volume", "gev/corr_feature_att"),
                                           ("remp", "final"), ("update", "iter1/disp")])
 def test_each_switch_changes_its_stage(switch, stage):
     """Switching a component on, with all shared weights equal, changes the stage it acts on (no dead
     switch) and nothing before it."""
-    base_cfg = _tiny(mca=False, camp=False, remp=False, update="gru")
+    base_cfg = _tiny(mca=False, camp_volume=False, remp=False, update="gru")
     torch.manual_seed(1)
     base = MochaMVS(base_cfg).eval()
     on_cfg = apply_overrides(MVSConfig, base_cfg, [f"{switch}=lstm" if switch == "update" else f"{switch}=true"])
@@ -113,10 +117,11 @@ def test_each_switch_changes_its_stage(switch, stage):
               and on.state_dict()[k].shape == v.shape}
     on.load_state_dict(shared, strict=False)
     images, K, E, lo, hi = _scene(h=32, w=64, seed=3)
-    rec_a, rec_b = {}, {}
+    rec_a, rec_b = DictRecorder(), DictRecorder()
     with torch.no_grad():
-        rec_a["final"] = base(images, K, E, lo, hi, intermediates=rec_a)["index_norm"]
-        rec_b["final"] = on(images, K, E, lo, hi, intermediates=rec_b)["index_norm"]
+        rec_a.record("final", base(images, K, E, lo, hi, recorder=rec_a).estimate)
+        rec_b.record("final", on(images, K, E, lo, hi, recorder=rec_b).estimate)
+    rec_a, rec_b = rec_a.values, rec_b.values
     torch.testing.assert_close(rec_a["corr/cost_volume"], rec_b["corr/cost_volume"], rtol=0, atol=0)
     a, b = rec_a[stage], rec_b[stage]
     assert (a - b).abs().max() > 0.1 * a.std()
@@ -154,7 +159,7 @@ def test_plane_sweep_correlation_is_the_unchunked_reference():
 
 def test_pixel_view_weight_and_aggregation():
     torch.manual_seed(0)
-    pvw = PixelViewWeight(1, 16, depth_chunk=3)
+    pvw = PixelViewWeight(num_groups=1, hidden=16, depth_chunk=3)
     corr = torch.randn(2, 1, 10, 5, 6)
     w = pvw(corr)
     logits = pvw.conv(corr.permute(0, 2, 1, 3, 4).reshape(20, 1, 5, 6)).view(2, 10, 5, 6)
@@ -213,4 +218,4 @@ def test_depth_chunk_does_not_change_the_output():
     with torch.no_grad():
         out_a, out_b = a(images, K, E, lo, hi), b(images, K, E, lo, hi)
     for key in ("depth", "confidence"):
-        assert torch.equal(out_a[key], out_b[key]), key
+        assert torch.equal(getattr(out_a, key), getattr(out_b, key)), key

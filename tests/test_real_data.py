@@ -126,7 +126,7 @@ def test_middlebury_v2_bad2_per_pair_beside_stereosgbm():
         name = Path(ds.samples[i][0]).parent.name
         item = ds[i]
         with torch.inference_mode():
-            pred = model(item["left"][None], item["right"][None])[0, 0].numpy()
+            pred = model(item["left"][None], item["right"][None]).estimate[0, 0].numpy()
         gt, valid = item["disp"][0].numpy(), item["valid"][0].numpy()
         left = item["left"].permute(1, 2, 0).numpy().astype(np.uint8)
         right = item["right"].permute(1, 2, 0).numpy().astype(np.uint8)

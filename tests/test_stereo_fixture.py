@@ -16,6 +16,7 @@ import pytest
 import torch
 
 from mocha_mvs.convert import convert_official
+from mocha_mvs.heads import DictRecorder
 from mocha_mvs.stereo import MochaStereo
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
@@ -54,11 +55,11 @@ def run(request):
     fx = np.load(REF / f"fixture_{variant}.npz")
     left = torch.from_numpy(fx["left"])[None].float()
     right = torch.from_numpy(fx["right"])[None].float()
-    rec4: dict = {}
-    rec1: dict = {}
+    recorder4, recorder1 = DictRecorder(), DictRecorder()
     with torch.no_grad():
-        out4 = model(left, right, iters=4, intermediates=rec4)
-        model(left, right, iters=1, intermediates=rec1)
+        out4 = model(left, right, iters=4, recorder=recorder4).estimate
+        model(left, right, iters=1, recorder=recorder1)
+    rec4, rec1 = recorder4.values, recorder1.values
     ours = {k: v.numpy() for k, v in rec4.items()}
     ours["disp_q_it1"] = ours["disp_q_iters"][0]
     ours["disp_q_it4"] = ours["disp_q_iters"][3]

@@ -95,10 +95,10 @@ def test_pad_unpad_roundtrip(h, w):
 def test_model_unpads_odd_sizes_exactly(tiny):
     left, right = _pair(45, 70)
     with torch.no_grad():
-        out = tiny(left, right)
+        out = tiny(left, right).estimate
         lp, pads = pad_to_multiple(left)
         rp, _ = pad_to_multiple(right)
-        ref = unpad(tiny(lp, rp), pads)
+        ref = unpad(tiny(lp, rp).estimate, pads)
     assert out.shape == (1, 1, 45, 70)
     torch.testing.assert_close(out, ref, rtol=0, atol=0)
 
@@ -125,7 +125,7 @@ def test_save_strict_reload_same_output(tiny, tmp_path):
     assert model.config == tiny.config and not model.training
     left, right = _pair(64, 96, seed=3)
     with torch.no_grad():
-        torch.testing.assert_close(model(left, right), tiny(left, right), rtol=0, atol=0)
+        torch.testing.assert_close(model(left, right).estimate, tiny(left, right).estimate, rtol=0, atol=0)
     model_more = load_model(path, overrides=["iters=3"])
     assert model_more.config.iters == 3
 
@@ -248,7 +248,7 @@ def test_run_stereo_on_arrays_gives_what_the_model_gives(tiny):
     res = run_stereo(tiny, left, right, iters=2)
     with torch.inference_mode():
         expect = tiny(torch.from_numpy(left).permute(2, 0, 1)[None].float(),
-                      torch.from_numpy(right).permute(2, 0, 1)[None].float(), iters=2)[0, 0].numpy()
+                      torch.from_numpy(right).permute(2, 0, 1)[None].float(), iters=2).estimate[0, 0].numpy()
     np.testing.assert_array_equal(res.disparity, expect)
     assert res.iters == 2 and res.seconds > 0
     assert run_stereo(tiny, left, right).iters == tiny.config.iters

@@ -69,7 +69,7 @@ def _bn(ch: int) -> nn.BatchNorm2d:
 class SqueezeExcite(nn.Module):
     """``x * sigmoid(expand(silu(reduce(mean_hw(x)))))``; x: ``B x C x H x W``."""
 
-    def __init__(self, channels: int, reduced: int):
+    def __init__(self, channels: int, *, reduced: int):
         super().__init__()
         self.conv_reduce = nn.Conv2d(channels, reduced, 1, bias=True)
         self.conv_expand = nn.Conv2d(reduced, channels, 1, bias=True)
@@ -83,7 +83,7 @@ class SqueezeExcite(nn.Module):
 class ConvBnAct(nn.Module):
     """``cn`` block: kxk conv -> BN -> SiLU, residual when shapes allow."""
 
-    def __init__(self, in_ch: int, out_ch: int, stride: int, k: int = 3):
+    def __init__(self, in_ch: int, out_ch: int, stride: int, *, k: int = 3):
         super().__init__()
         self.conv = _conv(in_ch, out_ch, k, stride)
         self.bn1 = _bn(out_ch)
@@ -97,7 +97,7 @@ class ConvBnAct(nn.Module):
 class EdgeResidual(nn.Module):
     """``er`` block (fused MBConv): kxk expansion conv -> BN -> SiLU -> 1x1 projection -> BN."""
 
-    def __init__(self, in_ch: int, out_ch: int, stride: int, exp: int, k: int = 3):
+    def __init__(self, in_ch: int, out_ch: int, stride: int, *, exp: int, k: int = 3):
         super().__init__()
         mid = in_ch * exp
         self.conv_exp = _conv(in_ch, mid, k, stride)
@@ -114,7 +114,7 @@ class EdgeResidual(nn.Module):
 class InvertedResidual(nn.Module):
     """``ir`` block (MBConv): 1x1 expansion -> BN/SiLU -> depthwise kxk -> BN/SiLU -> SE -> 1x1 -> BN."""
 
-    def __init__(self, in_ch: int, out_ch: int, stride: int, exp: int, se_ratio: float, k: int = 3):
+    def __init__(self, in_ch: int, out_ch: int, stride: int, *, exp: int, se_ratio: float, k: int = 3):
         super().__init__()
         mid = in_ch * exp
         self.conv_pw = nn.Conv2d(in_ch, mid, 1, bias=False)
@@ -122,7 +122,7 @@ class InvertedResidual(nn.Module):
         self.conv_dw = _conv(mid, mid, k, stride, groups=mid)
         self.bn2 = _bn(mid)
         # SE width is relative to the block input, not the expanded width (EfficientNetV2 convention).
-        self.se = SqueezeExcite(mid, max(1, int(round(in_ch * se_ratio)))) if se_ratio > 0 else nn.Identity()
+        self.se = SqueezeExcite(mid, reduced=max(1, int(round(in_ch * se_ratio)))) if se_ratio > 0 else nn.Identity()
         self.conv_pwl = nn.Conv2d(mid, out_ch, 1, bias=False)
         self.bn3 = _bn(out_ch)
         self.has_skip = stride == 1 and in_ch == out_ch
@@ -148,7 +148,7 @@ class EfficientNetV2(nn.Module):
     ``channels`` lists the C_i.
     """
 
-    def __init__(self, arch=TF_EFFICIENTNETV2_L, stem_channels: int = 32, num_stages: int = 6,
+    def __init__(self, arch=TF_EFFICIENTNETV2_L, *, stem_channels: int = 32, num_stages: int = 6,
                  out_stages=((0,), (1,), (2,), (3, 4), (5,))):
         super().__init__()
         self.conv_stem = _conv(3, stem_channels, 3, stride=2)
@@ -163,9 +163,9 @@ class EfficientNetV2(nn.Module):
                 if kind == "cn":
                     blocks.append(ConvBnAct(in_ch, out_ch, s))
                 elif kind == "er":
-                    blocks.append(EdgeResidual(in_ch, out_ch, s, exp))
+                    blocks.append(EdgeResidual(in_ch, out_ch, s, exp=exp))
                 elif kind == "ir":
-                    blocks.append(InvertedResidual(in_ch, out_ch, s, exp, se))
+                    blocks.append(InvertedResidual(in_ch, out_ch, s, exp=exp, se_ratio=se))
                 else:
                     raise ValueError(f"unknown block type {kind!r}")
                 in_ch = out_ch
@@ -187,7 +187,7 @@ class EfficientNetV2(nn.Module):
 
 def tf_efficientnetv2_l(num_stages: int = 6) -> EfficientNetV2:
     """The ``tf_efficientnetv2_l`` trunk as MoCha-Stereo uses it (stages 0-5, outputs at 1/2..1/32)."""
-    return EfficientNetV2(TF_EFFICIENTNETV2_L, 32, num_stages)
+    return EfficientNetV2(TF_EFFICIENTNETV2_L, stem_channels=32, num_stages=num_stages)
 
 
 def select_timm_state(model: EfficientNetV2, state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

@@ -59,7 +59,7 @@ class DepthwiseSeparable(nn.Module):
 class InvertedResidual(nn.Module):
     """``conv_pw`` (expand) -> ``bn1`` -> ReLU6 -> ``conv_dw`` -> ``bn2`` -> ReLU6 -> ``conv_pwl`` -> ``bn3``."""
 
-    def __init__(self, in_ch: int, out_ch: int, stride: int, expansion: int):
+    def __init__(self, in_ch: int, out_ch: int, stride: int, *, expansion: int):
         super().__init__()
         mid = in_ch * expansion
         self.conv_pw = nn.Conv2d(in_ch, mid, 1, bias=False)
@@ -92,7 +92,7 @@ class MobileNetV2(nn.Module):
         [16, 24, 32, 96, 160]
     """
 
-    def __init__(self, stages=MOBILENETV2_100, stem_channels: int = 32, stem_act: bool = True):
+    def __init__(self, stages=MOBILENETV2_100, *, stem_channels: int = 32, stem_act: bool = True):
         super().__init__()
         self.stem_act = stem_act
         self.conv_stem = nn.Conv2d(3, stem_channels, 3, 2, 1, bias=False)
@@ -106,7 +106,7 @@ class MobileNetV2(nn.Module):
                 if kind == "ds":
                     layers.append(DepthwiseSeparable(in_ch, out_ch, s))
                 else:
-                    layers.append(InvertedResidual(in_ch, out_ch, s, expansion))
+                    layers.append(InvertedResidual(in_ch, out_ch, s, expansion=expansion))
                 in_ch = out_ch
             blocks.append(nn.Sequential(*layers))
         self.blocks = nn.Sequential(*blocks)
@@ -126,4 +126,4 @@ class MobileNetV2(nn.Module):
 
 def mobilenetv2_100(stem_act: bool = True) -> MobileNetV2:
     """timm's ``mobilenetv2_100`` up to its 160-channel stage (width multiplier 1.0)."""
-    return MobileNetV2(MOBILENETV2_100, 32, stem_act)
+    return MobileNetV2(MOBILENETV2_100, stem_channels=32, stem_act=stem_act)

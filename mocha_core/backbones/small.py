@@ -18,8 +18,8 @@ __all__ = ["SmallBackbone"]
 class _Residual(nn.Module):
     def __init__(self, ch: int):
         super().__init__()
-        self.conv1 = ConvNormAct(ch, ch, 3, 1, 1, norm="batch", act="silu")
-        self.conv2 = ConvNormAct(ch, ch, 3, 1, 1, norm="batch", act=None)
+        self.conv1 = ConvNormAct(ch, ch, 3, stride=1, padding=1, norm="batch", act="silu")
+        self.conv2 = ConvNormAct(ch, ch, 3, stride=1, padding=1, norm="batch", act=None)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return torch.nn.functional.silu(x + self.conv2(self.conv1(x)))
@@ -33,12 +33,12 @@ class SmallBackbone(nn.Module):
         [16, 24, 32, 48, 64]
     """
 
-    def __init__(self, channels=(16, 24, 32, 48, 64), depth: int = 1):
+    def __init__(self, channels=(16, 24, 32, 48, 64), *, depth: int = 1):
         super().__init__()
         stages = []
         in_ch = 3
         for ch in channels:
-            layers = [ConvNormAct(in_ch, ch, 3, 2, 1, norm="batch", act="silu")]
+            layers = [ConvNormAct(in_ch, ch, 3, stride=2, padding=1, norm="batch", act="silu")]
             layers += [_Residual(ch) for _ in range(depth)]
             stages.append(nn.Sequential(*layers))
             in_ch = ch

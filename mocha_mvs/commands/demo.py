@@ -38,6 +38,7 @@ def run(args: argparse.Namespace) -> int:
 
     from mocha_mvs.demo import DEMO_SEED, DEMO_SIZE, run_mvs_demo, run_stereo_demo
     from mocha_mvs.errors import MochaInputError
+    from mocha_mvs.heads import DIVISOR
 
     t0 = time.perf_counter()
     if args.stereo:
@@ -50,8 +51,8 @@ def run(args: argparse.Namespace) -> int:
         w, h = DEMO_SIZE if args.size is None else (int(v) for v in args.size.lower().split("x"))
     except ValueError:
         raise MochaInputError(f"--size {args.size!r}: expected WxH, e.g. 640x512") from None
-    if w % 32 or h % 32 or w < 64 or h < 64:
-        raise MochaInputError(f"--size {w}x{h}: both sides must be multiples of 32, at least 64")
+    if w % DIVISOR or h % DIVISOR or w < 2 * DIVISOR or h < 2 * DIVISOR:
+        raise MochaInputError(f"--size {w}x{h}: both sides must be multiples of {DIVISOR}, at least {2 * DIVISOR}")
     if not 2 <= args.views <= 49:
         raise MochaInputError(f"--views {args.views}: the DTU-like rig has 2..49 cameras")
     if not 2 <= args.src_views <= args.views:

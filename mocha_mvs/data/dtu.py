@@ -29,15 +29,14 @@ import torch
 from mocha_mvs.data.schema import validate_item
 from mocha_mvs.data.transforms import color_jitter, crop_with_K, igev_depth_resize_crop, resize_with_K, to_float
 from mocha_mvs.errors import MochaInputError
+from mocha_mvs.heads import DIVISOR
 from mocha_mvs.io.cams import CamFile, read_cam
 from mocha_mvs.io.images import read_image, read_mask
 from mocha_mvs.io.pairs import read_pair
 from mocha_mvs.io.pfm import read_pfm
 from mocha_mvs.io.scan import ScanLayout, check_image_matches_K, find_scan
 
-__all__ = ["DTUTrainLayout", "DTUTrainDataset", "MVSTestDataset", "CROP_MULTIPLE"]
-
-CROP_MULTIPLE = 32  # the MVS head downsamples by up to 32 (as MVSNet's 640x512 crops)
+__all__ = ["DTUTrainLayout", "DTUTrainDataset", "MVSTestDataset"]
 
 
 @dataclass(frozen=True)
@@ -128,10 +127,10 @@ class DTUTrainDataset(torch.utils.data.Dataset):
         try:
             ch, cw = (int(v) for v in crop)
         except (TypeError, ValueError):
-            raise MochaInputError(f"crop {crop!r}: expected (H, W), two multiples of {CROP_MULTIPLE}") from None
-        if ch <= 0 or cw <= 0 or ch % CROP_MULTIPLE or cw % CROP_MULTIPLE:
+            raise MochaInputError(f"crop {crop!r}: expected (H, W), two multiples of {DIVISOR}") from None
+        if ch <= 0 or cw <= 0 or ch % DIVISOR or cw % DIVISOR:
             raise MochaInputError(f"crop (H, W) = ({ch}, {cw}): height and width must be positive multiples of "
-                                  f"{CROP_MULTIPLE}")
+                                  f"{DIVISOR} (the head's image size rule, as MVSNet's 640x512 crops)")
         if self.metas:
             scan, light, ref, _ = self.metas[0]
             self._check_crop_fits(self._path(self.layout.image_file, scan, ref, light), (ch, cw))

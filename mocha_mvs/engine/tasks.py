@@ -8,15 +8,15 @@ from __future__ import annotations
 import importlib
 import math
 from abc import ABC, abstractmethod
-from typing import Any
 
 import numpy as np
 import torch
 
 from mocha_core.losses import mvs_sequence_loss, normalised_inverse_depth, stereo_sequence_loss
-from mocha_mvs.config import config_from_dict, config_to_dict, load_config
+from mocha_mvs.config import config_from_dict, config_to_dict, current_keys, load_config
 from mocha_mvs.engine.config import TrainConfig
 from mocha_mvs.errors import MochaInputError
+from mocha_mvs.heads import HeadOutput
 
 __all__ = ["Task", "StereoTask", "MVSTask", "make_task"]
 
@@ -38,9 +38,10 @@ class Task(ABC):
     def _resolve_model_config(self, path: str):
         cls = self._config_class()
         base = load_config(cls, path or None)
+        where = f"{path or '<defaults>'} + model overrides"
         data = config_to_dict(base)
-        data.update(self.cfg.model)
-        model_cfg = config_from_dict(cls, data, f"{path or '<defaults>'} + model overrides")
+        data.update(current_keys(cls, self.cfg.model, where, "model."))
+        model_cfg = config_from_dict(cls, data, where)
         if getattr(model_cfg, "head", self.head) != self.head:
             raise MochaInputError(f"model config {path}: head {model_cfg.head!r}, the training config says "
                                   f"{self.head!r}")
@@ -82,10 +83,10 @@ class StereoTask(Task):
 
     def loss(self, model, batch: dict, device) -> tuple[torch.Tensor, dict, dict]:
         b = _to(batch, device)
-        init, preds = model(b["left"], b["right"], iters=self.cfg.train_iters, test_mode=False)
-        loss, scalars = stereo_sequence_loss(init, preds, b["disp"], b["valid"], self.cfg.loss_gamma,
+        out = model(b["left"], b["right"], iters=self.cfg.train_iters, test_mode=False)
+        loss, scalars = stereo_sequence_loss(out.initial, out.iterations, b["disp"], b["valid"], self.cfg.loss_gamma,
                                              self.cfg.max_disp)
-        return loss, scalars, {"disp_pred": preds[-1][0].detach().float(), "disp_gt": b["disp"][0]}
+        return loss, scalars, {"disp_pred": out.estimate[0].detach().float(), "disp_gt": b["disp"][0]}
 
     @torch.no_grad()
     def validate(self, model, loader, device, autocast) -> dict[str, float]:
@@ -95,7 +96,7 @@ class StereoTask(Task):
         for batch in loader:
             b = _to(batch, device)
             with autocast():
-                pred = model(b["left"], b["right"], iters=self.cfg.val_iters, test_mode=True)
+                pred = model(b["left"], b["right"], iters=self.cfg.val_iters, test_mode=True).estimate
             for i in range(pred.shape[0]):
                 ev.process(pred[i, 0].float(), b["disp"][i, 0], b["valid"][i, 0])
         return ev.evaluate()
@@ -153,17 +154,16 @@ class MVSTask(Task):
                               robust=False, seed=self.cfg.seed, layout=d.layout, crop=crops["val_crop"])
         return train, val
 
-    def _forward(self, model, b: dict, iters: int, test_mode: bool) -> Any:
+    def _forward(self, model, b: dict, iters: int, test_mode: bool) -> HeadOutput:
         return model(b["images"], b["intrinsics"], b["cam_T_world"], b["depth_min"], b["depth_max"], iters=iters,
                      test_mode=test_mode)
 
     def loss(self, model, batch: dict, device) -> tuple[torch.Tensor, dict, dict]:
         b = _to(batch, device)
         out = self._forward(model, b, self.cfg.train_iters, test_mode=False)
-        init, preds = out["init_index_norm"], out["index_norm_iters"]
         gt = normalised_inverse_depth(b["depth"], b["depth_min"], b["depth_max"])
-        loss, scalars = mvs_sequence_loss(init, preds, gt, b["mask"], self.cfg.loss_gamma)
-        return loss, scalars, {"n_pred": preds[-1][0].detach().float(), "n_gt": gt[0] * b["mask"][0]}
+        loss, scalars = mvs_sequence_loss(out.initial, out.iterations, gt, b["mask"], self.cfg.loss_gamma)
+        return loss, scalars, {"n_pred": out.estimate[0].detach().float(), "n_gt": gt[0] * b["mask"][0]}
 
     @torch.no_grad()
     def validate(self, model, loader, device, autocast) -> dict[str, float]:
@@ -172,7 +172,7 @@ class MVSTask(Task):
             b = _to(batch, device)
             with autocast():
                 out = self._forward(model, b, self.cfg.val_iters, test_mode=True)
-            depth = out["depth"]
+            depth = out.depth
             errors.append((depth.float() - b["depth"]).abs()[b["mask"]].cpu())
         err = torch.cat(errors) if errors else torch.zeros(0)
         n = err.numel()
