@@ -56,10 +56,10 @@ def normalised_inverse_depth(depth: torch.Tensor, depth_min: torch.Tensor, depth
     check_shape(depth, ("B", 1, "H", "W"), "depth", dims)
     check_shape(depth_min, ("B",), "depth_min", dims)
     check_shape(depth_max, ("B",), "depth_max", dims)
-    inv_min = 1.0 / depth_max.view(-1, 1, 1, 1)  # the far end has the smallest inverse depth
-    inv_max = 1.0 / depth_min.view(-1, 1, 1, 1)
-    inv_depth = torch.where(depth > 0, 1.0 / depth.clamp_min(1e-12), inv_min)
-    return (inv_depth - inv_min) / (inv_max - inv_min)
+    inv_far = 1.0 / depth_max.view(-1, 1, 1, 1)
+    inv_near = 1.0 / depth_min.view(-1, 1, 1, 1)
+    inv_depth = torch.where(depth > 0, 1.0 / depth.clamp_min(1e-12), inv_far)
+    return (inv_depth - inv_far) / (inv_near - inv_far)
 
 
 def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

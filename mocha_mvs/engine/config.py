@@ -15,9 +15,7 @@ from typing import Any, Literal
 from mocha_mvs.data.dtu import DTUTrainLayout
 from mocha_mvs.data.stereo_datasets import AugmentConfig
 
-__all__ = ["TrainConfig", "DataConfig", "OptimConfig", "HEAD_NAMES", "resolve_model_config_path"]
-
-HEAD_NAMES = ("mocha_stereo", "mocha_mvs")
+__all__ = ["TrainConfig", "DataConfig", "OptimConfig", "resolve_model_config_path"]
 
 
 @dataclass(frozen=True)
