@@ -1,4 +1,12 @@
-"""Motif Channel Attention (MCA) with Cross-Attention Motif Projection (CAMP): MoCha's MCCV guidance.
+"""Motif Channel Attention (MCA) and its CAMP projection: the motif half of MoCha's MCCV.
+
+The paper's terms: MCA mines ``N_s`` motif channels from the high-passed features with learned 3x3
+sliding windows; CAMP, the Channel Affinity Matrix Profile, is ``CAMP(s, c) = f_mc(s) * f(c)``, every
+motif channel times every normal channel; the Motif Channel Correlation Volume (MCCV) is MCA on the
+feature maps plus the correlation volume guided by CAMP. As upstream, this module returns per scale the
+3-D conv of CAMP, one map per feature channel, and the heads gate their cost volumes with it
+(FeatureAtt): at 1/8 and 1/16 in the hourglass (MCA for the feature maps, both heads) and at 1/4 on
+the correlation volume (the MVS head's ``camp_volume``).
 
 Per scale, with left features ``F_L`` (and right ``F_R``):
 
@@ -16,8 +24,8 @@ Two upstream versions, selected by ``variant``:
 * ``"v1.1"`` (repository code since 2024-11): ``N = cat(F_L, F_R)`` (sw has 2C inputs), ``X = F_L``;
 * ``"v1.0"`` (the released checkpoint): ``N = F_L`` (sw has C inputs), ``X = HP(F_L)``.
 
-Nothing here correlates the views; the output only guides the cost aggregation (FeatureAtt in the
-hourglass). Scales whose output is never read (MoCha's 1/4) are simply not built.
+Nothing here correlates the views; the output only gates cost volumes (FeatureAtt). A head builds only
+the scales it reads (MoCha-Stereo never reads its 1/4 output, so that branch is not built).
 """
 
 from __future__ import annotations
@@ -59,7 +67,7 @@ def high_pass(x: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tenso
 
 
 class MotifChannelAttention(nn.Module):
-    """MCA + CAMP at several scales.
+    """MCA's motif channels and their CAMP projection at several scales (upstream's module ``mccv``).
 
     Args:
         channels: dict scale name -> left feature channels C_s (e.g. ``{"8x": 192, "16x": 448}``).

@@ -131,7 +131,7 @@ def _model(model, head: str) -> torch.nn.Module:
 
 def run_mvs(model, scan, out: str | os.PathLike, *, views: int = 5, iters: int | None = None,
             ref_views: list[int] | None = None, image_size: str | tuple[int, int] | None = None,
-            max_size: int | None = None, num_depths: int = 192, interval_scale: float = 1.06,
+            max_size: int | None = None, cam_num_planes: int | None = None, interval_scale: float = 1.06,
             cam_dir: str | None = None, train_scan: int | None = None, light: int = 3,
             intrinsics_scale: float | None = None, progress: bool = False) -> MVSRun:
     """Depth maps and confidence of the reference views of a scan, written under ``out``.
@@ -147,7 +147,8 @@ def run_mvs(model, scan, out: str | os.PathLike, *, views: int = 5, iters: int |
         iters: update iterations (default: the checkpoint's).
         ref_views: only these reference views (default: every one of ``pair.txt``).
         image_size, max_size: resize first (:func:`target_size`); default: the files' size.
-        num_depths, interval_scale: how a ``DEPTH_MIN DEPTH_INTERVAL`` cam line becomes a range.
+        cam_num_planes, interval_scale: how a ``DEPTH_MIN DEPTH_INTERVAL`` cam line becomes a range
+            (``cam_num_planes`` None: MVSNet's 192, :data:`~mocha_mvs.io.cams.MVSNET_CAM_NUM_PLANES`).
         progress: show a progress bar (stderr).
 
     Raises:
@@ -156,7 +157,7 @@ def run_mvs(model, scan, out: str | os.PathLike, *, views: int = 5, iters: int |
     from tqdm import tqdm
 
     from mocha_mvs.data.dtu import MVSTestDataset
-    from mocha_mvs.io.cams import CamFile, DepthLine, write_cam
+    from mocha_mvs.io.cams import MVSNET_CAM_NUM_PLANES, CamFile, DepthLine, write_cam
     from mocha_mvs.io.images import image_size as read_size
     from mocha_mvs.io.images import write_image
     from mocha_mvs.io.pfm import write_pfm
@@ -171,7 +172,8 @@ def run_mvs(model, scan, out: str | os.PathLike, *, views: int = 5, iters: int |
         scan, train_scan=train_scan, light=light, cam_dir=cam_dir, intrinsics_scale=intrinsics_scale)
     model = _model(model, "mocha_mvs")
     dataset = MVSTestDataset([layout], num_views=views, ref_views=ref_views,
-                             pixel_center=model.config.k_scaling == "pixel_center", num_depths=num_depths,
+                             pixel_center=model.config.k_scaling == "pixel_center",
+                             cam_num_planes=MVSNET_CAM_NUM_PLANES if cam_num_planes is None else cam_num_planes,
                              interval_scale=interval_scale)
     if ref_views is not None:
         unknown = sorted(set(ref_views) - set(layout.pairs.refs))

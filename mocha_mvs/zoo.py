@@ -41,9 +41,9 @@ class ZooEntry:
 
 ZOO: dict[str, ZooEntry] = {
     "mvs-tiny-synth": ZooEntry("mvs-tiny-synth", "mocha_mvs", "configs/zoo/mvs_tiny_synth.yaml",
-                               "tiny MoCha-MVS (MCA + MCCV + ConvLSTM) trained on mocha synth scans"),
+                               "tiny MoCha-MVS (MCCV, ConvLSTM) trained on mocha synth scans"),
     "stereo-tiny-synth": ZooEntry("stereo-tiny-synth", "mocha_stereo", "configs/zoo/stereo_tiny_synth.yaml",
-                                  "tiny MoCha-Stereo (MCA v1.1 + MCCV) trained on mocha synth stereo pairs"),
+                                  "tiny MoCha-Stereo (MCCV with MCA v1.1) trained on mocha synth stereo pairs"),
 }
 
 

@@ -90,8 +90,8 @@ def test_cam_depth_line_variants_are_explicit(tmp_path):
     p.write_text(GOOD_CAM.format(depth="425.0 2.5"))
     cam = read_cam(p)
     assert cam.depth_line == DepthLine.MIN_INTERVAL
-    assert cam.depth_range(num_depths=192) == pytest.approx((425.0, 425.0 + 2.5 * 191))
-    assert cam.depth_range(num_depths=192, interval_scale=1.06)[1] == pytest.approx(425.0 + 2.5 * 1.06 * 191)
+    assert cam.depth_range(cam_num_planes=192) == pytest.approx((425.0, 425.0 + 2.5 * 191))
+    assert cam.depth_range(cam_num_planes=192, interval_scale=1.06)[1] == pytest.approx(425.0 + 2.5 * 1.06 * 191)
     p.write_text(GOOD_CAM.format(depth="425.0 935.0"))
     assert read_cam(p).depth_line == DepthLine.MIN_MAX
     assert read_cam(p).depth_range() == (425.0, 935.0)

@@ -21,7 +21,7 @@ from mocha_mvs.data.synthetic.scene import TARGET_SCENE, WORLD_T_SCENE, make_sce
 from mocha_mvs.data.view_selection import angle_weight, project_visibility, select_views, view_selection_scores
 from mocha_mvs.errors import MochaInputError
 from mocha_mvs.io import DepthLine, read_cam, read_image, read_mask, read_pair, read_pfm, read_ply
-from mocha_mvs.io.cams import MVSNET_NUM_DEPTHS
+from mocha_mvs.io.cams import MVSNET_CAM_NUM_PLANES
 from mocha_mvs.io.scan import find_scan
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
@@ -216,7 +216,7 @@ def test_gt_depth_lies_inside_every_camera_depth_range(synth):
         lo, hi = read_cam(layouts.test_cam_path(root, SCAN, v)).depth_range()
         assert (lo, hi) == summary.test_depth_range
         assert lo < d[d > 0].min() and d.max() < hi
-        lo2, hi2 = read_cam(layouts.cam_path(root, v)).depth_range(num_depths=MVSNET_NUM_DEPTHS)
+        lo2, hi2 = read_cam(layouts.cam_path(root, v)).depth_range(cam_num_planes=MVSNET_CAM_NUM_PLANES)
         assert lo2 < d[d > 0].min() and d.max() < hi2 + 1e-6
     assert summary.gt_depth_range[0] - summary.test_depth_range[0] >= 10.0  # the documented 10 mm margin
 

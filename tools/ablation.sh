@@ -16,7 +16,7 @@ run() {  # name, overrides...
   mocha train --config "$CFG" out_dir="runs/ablation/$name" "$@" > "runs/ablation/$name.log" 2>&1
 }
 # REMP first: it is the slowest run, so the two workers finish close together.
-( run remp model.mca=true model.camp=true model.remp=true; run mccv model.mca=true model.camp=true ) &
+( run remp model.mca=true model.camp_volume=true model.remp=true; run mccv model.mca=true model.camp_volume=true ) &
 ( run igev; run mca model.mca=true ) &
 # The noise floor: the IGEV-MVS-equivalent row again with another seed (run beside the others).
 run igev_seed10 seed=10 &

@@ -63,6 +63,9 @@ def main() -> None:
     scans = sorted(int(p.name[4:]) for p in args.heldout.glob("scan[0-9]*") if (p / "images").is_dir())
     previous = args.out / "results.json"
     results: dict[str, dict] = json.load(open(previous))["runs"] if previous.is_file() else {}
+    for r in results.values():  # files written before the MVS config's camp became camp_volume
+        if "camp" in r["switches"]:
+            r["switches"]["camp_volume"] = r["switches"].pop("camp")
     from mocha_mvs import zoo
 
     jobs = [(name, *final_checkpoint(args.runs / name), args.runs / name) for name in args.names]
@@ -91,7 +94,8 @@ def main() -> None:
                   f"acc {res.acc:.3f} comp {res.comp:.3f} overall {res.overall:.3f} mm, {res.n_in} points", flush=True)
         mean = {k: float(np.mean([r[k] for r in per_scan])) for k in per_scan[0] if k != "scan"}
         results[name] = {"checkpoint": str(weights), "step": step, "params": params,
-                         "switches": {"mca": cfg.mca, "camp": cfg.camp, "remp": cfg.remp, "update": cfg.update},
+                         "switches": {"mca": cfg.mca, "camp_volume": cfg.camp_volume, "remp": cfg.remp,
+                                      "update": cfg.update},
                          "validation": last_validation(run).get("val", {}) if run else {},
                          "mean": mean, "scans": per_scan}
 
@@ -99,14 +103,14 @@ def main() -> None:
     with atomic_open(args.out / "results.json", "w") as f:
         json.dump({"heldout_scans": scans, "views": args.views, "runs": results}, f, indent=1)
     print(f"\nheld-out scans {scans} ({args.heldout}), means over scans:\n")
-    print("| run | mca | camp | remp | update | params | val abs err (mm) | depth abs err (mm) | < 2 mm (%) "
+    print("| run | mca | camp_volume | remp | update | params | val abs err (mm) | depth abs err (mm) | < 2 mm (%) "
           "| < 4 mm (%) | acc (mm) | comp (mm) | overall (mm) | points |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     order = ["igev", "igev_seed10", "mca", "mccv", "remp", "bundled"]  # the table's rows, then anything else
     for name, r in sorted(results.items(), key=lambda kv: order.index(kv[0]) if kv[0] in order else len(order)):
         s, m = r["switches"], r["mean"]
         val = r["validation"].get("abs_err_mm", float("nan"))
-        print(f"| {name} | {s['mca']} | {s['camp']} | {s['remp']} | {s['update']} | {r['params'] / 1e6:.3f} M "
+        print(f"| {name} | {s['mca']} | {s['camp_volume']} | {s['remp']} | {s['update']} | {r['params'] / 1e6:.3f} M "
               f"| {val:.2f} | {m['abs_err_mm']:.2f} | {m['pct_2mm']:.1f} | {m['pct_4mm']:.1f} | {m['acc']:.3f} "
               f"| {m['comp']:.3f} | {m['overall']:.3f} | {m['points']:.0f} |")
 

@@ -1,7 +1,7 @@
 # The synthetic MVS ablation (docs/ABLATION.md): the tiny CPU MVS head trained four times with the
 # same data, steps, schedule and seed, one MoCha component added per row. This file is row 1, the
 # IGEV-MVS-equivalent (every motif module off, IGEV-MVS's ConvGRU); tools/ablation.sh adds the
-# others one override each: +MCA (model.mca=true), +MCCV (model.camp=true), +REMP (model.remp=true).
+# others one override each: +MCA (model.mca=true), +MCCV (model.camp_volume=true), +REMP (model.remp=true).
 # Data: the bundled model's training scans (tools/train_zoo.sh: mocha synth ... --seed 101), scans
 # 1-5 train, scan 6 validates; the held-out evaluation scans are rendered with another seed.
 head: mocha_mvs
@@ -10,7 +10,7 @@ model:
   num_depths: 32
   iters: 2
   mca: false
-  camp: false
+  camp_volume: false
   remp: false
   update: gru
 data:
@@ -32,7 +32,7 @@ data:
     depth_file: Depths_raw/scan{scan}/depth_map_{view:04d}.pfm
     mask_file: Depths_raw/scan{scan}/depth_visual_{view:04d}.png
     depth_transform: none
-    num_depths: 192
+    cam_num_planes: 192
     interval_scale: 1.06
 steps: 600
 batch_size: 2

@@ -27,7 +27,7 @@ data:
     depth_file: Depths_raw/scan{scan}/depth_map_{view:04d}.pfm
     mask_file: Depths_raw/scan{scan}/depth_visual_{view:04d}.png
     depth_transform: none
-    num_depths: 192
+    cam_num_planes: 192
     interval_scale: 1.06
 steps: 20
 batch_size: 2

@@ -29,7 +29,7 @@ data:
     mask_file: Depths_raw/scan{scan}/depth_visual_{view:04d}.png
     depth_transform: igev
     mask_threshold: 10
-    num_depths: 192            # MVSNet's "DEPTH_MIN DEPTH_INTERVAL" line -> range min + 1.06 * 2.5 * 191
+    cam_num_planes: 192        # MVSNet's "DEPTH_MIN DEPTH_INTERVAL" line -> range min + 1.06 * 2.5 * 191
     interval_scale: 1.06
 # 32 epochs of 27,097 samples at a global batch of 6 (3 GPUs x batch_size 2, as IGEV-MVS's batch 6):
 # 4,516 steps per epoch. With another GPU count, scale steps (or batch_size) to keep 32 epochs.

@@ -18,7 +18,7 @@ corr_levels: 2
 corr_radius: 4
 update: gru
 mca: false
-camp: false
+camp_volume: false
 remp: false
 k_scaling: plain           # K[:2] / 4, as IGEV-MVS (its weights were trained with it)
 sweep_matrices: projection # P_src @ inv(P_ref), IGEV-MVS's float32 arithmetic

@@ -1,6 +1,7 @@
 # A small CPU-trainable MoCha-MVS for tests and quick experiments (not the published model):
-# small backbone, narrow stems, 32 planes, 32-wide recurrent states, 2 iterations; MCA, MCCV and the
-# ConvLSTM on, REMP off (its fixed-width UNet alone has 2.4 M parameters; override remp=true to add it).
+# small backbone, narrow stems, 32 planes, 32-wide recurrent states, 2 iterations; the MCCV (mca and
+# camp_volume) and the ConvLSTM on, REMP off (its fixed-width UNet alone has 2.4 M parameters; override
+# remp=true to add it).
 head: mocha_mvs
 backbone: small
 backbone_channels: [16, 24, 32, 48, 64]
@@ -16,7 +17,7 @@ hidden_dims: [32, 32, 32]
 corr_levels: 2
 corr_radius: 2
 mca: true
-camp: true
+camp_volume: true
 mca_windows: 4
 remp: false               # REMP alone is 2.4 M parameters (fixed widths); switch on with remp=true
 update: lstm

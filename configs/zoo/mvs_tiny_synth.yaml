@@ -1,5 +1,5 @@
 # The bundled model "mvs-tiny-synth" (mocha_mvs/weights/mvs-tiny-synth.safetensors): the tiny CPU
-# MoCha-MVS (configs/mvs/tiny_cpu.yaml: small backbone, MCA + MCCV + ConvLSTM, REMP off) with 48 planes,
+# MoCha-MVS (configs/mvs/tiny_cpu.yaml: small backbone, MCCV + ConvLSTM, REMP off) with 48 planes,
 # trained by `mocha train` on `mocha synth` scans at 640x512 (DTU's training size), on random 320x256
 # crops. The exact commands (data, training, resume, export) are in tools/train_zoo.sh; the choices
 # and the curves in docs/TRAINING.md.
@@ -31,7 +31,7 @@ data:
     depth_file: Depths_raw/scan{scan}/depth_map_{view:04d}.pfm
     mask_file: Depths_raw/scan{scan}/depth_visual_{view:04d}.png
     depth_transform: none
-    num_depths: 192
+    cam_num_planes: 192
     interval_scale: 1.06
 steps: 1800
 batch_size: 2

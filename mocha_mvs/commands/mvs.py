@@ -35,8 +35,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--image-size", default=None, help="resize every image to WxH first (e.g. 1600x1152)")
     p.add_argument("--max-size", type=int, default=None,
                    help="resize so the longest side is at most this, each side a multiple of 32")
-    p.add_argument("--num-depths", type=int, default=192,
-                   help="planes of a 'DEPTH_MIN DEPTH_INTERVAL' cam line when turned into a range (192)")
+    # --num-depths is the option's old name, kept so that old command lines run.
+    p.add_argument("--cam-planes", "--num-depths", dest="cam_num_planes", type=int, default=None, metavar="N",
+                   help="planes a 'DEPTH_MIN DEPTH_INTERVAL' cam line stands for when turned into a range "
+                        "(min + interval * scale * (N - 1); default MVSNet's 192); not the network's planes")
     p.add_argument("--interval-scale", type=float, default=1.06,
                    help="interval scale for such a line (1.06, the MVSNet/IGEV-MVS DTU test setting)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
@@ -64,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     res = run_mvs(args.weights, args.scan_dir, args.out, views=args.views, iters=args.iters, ref_views=args.ref_views,
-                  image_size=args.image_size, max_size=args.max_size, num_depths=args.num_depths,
+                  image_size=args.image_size, max_size=args.max_size, cam_num_planes=args.cam_num_planes,
                   interval_scale=args.interval_scale, cam_dir=args.cam_dir, train_scan=args.train_scan,
                   light=args.light, intrinsics_scale=args.intrinsics_scale, progress=not args.no_progress)
     print(res.summary())

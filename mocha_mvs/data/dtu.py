@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 import torch
@@ -30,7 +31,7 @@ from mocha_mvs.data.schema import validate_item
 from mocha_mvs.data.transforms import color_jitter, crop_with_K, igev_depth_resize_crop, resize_with_K, to_float
 from mocha_mvs.errors import MochaInputError
 from mocha_mvs.heads import DIVISOR
-from mocha_mvs.io.cams import CamFile, read_cam
+from mocha_mvs.io.cams import MVSNET_CAM_NUM_PLANES, CamFile, read_cam
 from mocha_mvs.io.images import read_image, read_mask
 from mocha_mvs.io.pairs import read_pair
 from mocha_mvs.io.pfm import read_pfm
@@ -51,8 +52,12 @@ class DTUTrainLayout:
         image_file, depth_file, mask_file: path patterns under the root.
         depth_transform: ``"none"`` (depth at the image size) or ``"igev"`` (1600x1200 -> 640x512).
         mask_threshold: mask pixels with value > this are valid (IGEV-MVS: 10).
-        num_depths, interval_scale: how a ``DEPTH_MIN DEPTH_INTERVAL`` cam line becomes a range.
+        cam_num_planes, interval_scale: how a ``DEPTH_MIN DEPTH_INTERVAL`` cam line becomes a range
+            (:meth:`~mocha_mvs.io.cams.CamFile.depth_range`; not the network's plane count).
     """
+
+    # Keys of earlier configs (and of training checkpoints' embedded configs) -> today's fields.
+    RENAMED: ClassVar[dict[str, str]] = {"num_depths": "cam_num_planes"}
 
     pair_file: str = "Cameras/pair.txt"
     cam_dir: str = "Cameras/train"
@@ -62,7 +67,7 @@ class DTUTrainLayout:
     mask_file: str = "Depths/scan{scan}_train/depth_visual_{view:04d}.png"
     depth_transform: str = "none"
     mask_threshold: int = 10
-    num_depths: int = 192
+    cam_num_planes: int = MVSNET_CAM_NUM_PLANES
     interval_scale: float = 1.06
 
 
@@ -209,7 +214,7 @@ class DTUTrainDataset(torch.utils.data.Dataset):
                                   f"{self.layout.depth_transform!r})")
         depth = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32) * scale
         mask = mask & (depth > 0)
-        lo, hi = self._camera(scan, ref).depth_range(self.layout.num_depths, self.layout.interval_scale)
+        lo, hi = self._camera(scan, ref).depth_range(self.layout.cam_num_planes, self.layout.interval_scale)
         where = f"scan{scan} view {ref} light {light}"
         if self.crop is None:
             return validate_item(self._item(images, Ks, poses, lo, hi, views, depth, mask, scale, scan, light, ref),
@@ -260,16 +265,17 @@ class MVSTestDataset(torch.utils.data.Dataset):
         image_size: (W, H) to resize to, or None to keep the files' size (IGEV-MVS DTU: (1600, 1152)).
         pixel_center: K rule on resize; IGEV-MVS scales plainly (False), see docs/CONVENTIONS.md.
         ref_views: restrict to these reference views (default: all in pair.txt).
-        num_depths, interval_scale: how a ``DEPTH_MIN DEPTH_INTERVAL`` cam line becomes a range.
+        cam_num_planes, interval_scale: how a ``DEPTH_MIN DEPTH_INTERVAL`` cam line becomes a range.
     """
 
     def __init__(self, scan_dirs, num_views: int = 5, image_size: tuple[int, int] | None = None,
-                 pixel_center: bool = True, ref_views=None, num_depths: int = 192, interval_scale: float = 1.06):
+                 pixel_center: bool = True, ref_views=None, cam_num_planes: int = MVSNET_CAM_NUM_PLANES,
+                 interval_scale: float = 1.06):
         self.scans: list[ScanLayout] = [d if isinstance(d, ScanLayout) else find_scan(d) for d in scan_dirs]
         self.num_views = num_views
         self.image_size = image_size
         self.pixel_center = pixel_center
-        self.num_depths = num_depths
+        self.cam_num_planes = cam_num_planes
         self.interval_scale = interval_scale
         self.metas: list[tuple[int, int, list[int]]] = []
         for si, scan in enumerate(self.scans):
@@ -297,7 +303,7 @@ class MVSTestDataset(torch.utils.data.Dataset):
             images.append(img.transpose(2, 0, 1))
             Ks.append(K)
             poses.append(cam.cam_T_world)
-        lo, hi = scan.camera(ref).depth_range(self.num_depths, self.interval_scale)
+        lo, hi = scan.camera(ref).depth_range(self.cam_num_planes, self.interval_scale)
         item = {
             "images": torch.from_numpy(np.ascontiguousarray(np.stack(images))),
             "intrinsics": torch.from_numpy(np.stack(Ks)).float(),

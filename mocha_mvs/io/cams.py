@@ -32,10 +32,11 @@ import numpy as np
 from mocha_mvs.errors import MochaFormatError, MochaInputError
 from mocha_mvs.io.atomic import atomic_open
 
-__all__ = ["DepthLine", "CamFile", "read_cam", "write_cam", "format_cam"]
+__all__ = ["DepthLine", "CamFile", "read_cam", "write_cam", "format_cam", "MVSNET_CAM_NUM_PLANES"]
 
-# MVSNet's default plane count for the DEPTH_MIN DEPTH_INTERVAL variant (192 planes over 425..~935 mm).
-MVSNET_NUM_DEPTHS = 192
+# The planes a DEPTH_MIN DEPTH_INTERVAL line stands for (MVSNet's 192 over 425..~935 mm on DTU). It
+# only turns such a line into a range; a network's own plane count is its config's (MVSConfig.num_depths).
+MVSNET_CAM_NUM_PLANES = 192
 
 
 class DepthLine(str, enum.Enum):
@@ -69,18 +70,19 @@ class CamFile:
     depth_num: int | None = None
     depth_max: float | None = None
 
-    def depth_range(self, num_depths: int = MVSNET_NUM_DEPTHS, interval_scale: float = 1.0) -> tuple[float, float]:
+    def depth_range(self, cam_num_planes: int = MVSNET_CAM_NUM_PLANES,
+                    interval_scale: float = 1.0) -> tuple[float, float]:
         """(depth_min, depth_max) for any variant.
 
-        For ``MIN_INTERVAL`` the far end is ``min + interval * interval_scale * (num_depths - 1)``,
-        the last of MVSNet's ``num_depths`` planes. MVSNet/CasMVSNet use ``interval_scale = 1.06`` on
-        DTU (425 + 2.5 * 1.06 * 191 = 931.2 mm).
+        For ``MIN_INTERVAL`` the far end is ``min + interval * interval_scale * (cam_num_planes - 1)``,
+        the last of the ``cam_num_planes`` planes the line stands for (MVSNet: 192). MVSNet/CasMVSNet
+        use ``interval_scale = 1.06`` on DTU (425 + 2.5 * 1.06 * 191 = 931.2 mm).
         """
         if self.depth_line == DepthLine.NONE or self.depth_min is None:
             raise MochaInputError("this camera file has no depth line, so it has no depth range")
         if self.depth_line == DepthLine.MIN_INTERVAL:
             assert self.depth_interval is not None
-            return self.depth_min, self.depth_min + self.depth_interval * interval_scale * (num_depths - 1)
+            return self.depth_min, self.depth_min + self.depth_interval * interval_scale * (cam_num_planes - 1)
         assert self.depth_max is not None
         return self.depth_min, self.depth_max
 

@@ -52,7 +52,7 @@ from mocha_mvs.data.synthetic.scene import (
 from mocha_mvs.data.view_selection import project_visibility, select_views, view_selection_scores
 from mocha_mvs.errors import MochaInputError
 from mocha_mvs.io.atomic import atomic_open
-from mocha_mvs.io.cams import MVSNET_NUM_DEPTHS, CamFile, DepthLine, write_cam
+from mocha_mvs.io.cams import MVSNET_CAM_NUM_PLANES, CamFile, DepthLine, write_cam
 from mocha_mvs.io.images import write_image
 from mocha_mvs.io.pairs import write_pair
 from mocha_mvs.io.pfm import write_pfm
@@ -185,7 +185,7 @@ def workspace_depth_range(rig: Rig) -> tuple[float, float]:
 def write_rig_files(root: str | os.PathLike, rig: Rig) -> None:
     """``Cameras/``: full-size and ``train/`` cams (MVSNet depth line) and the rig's ``pair.txt``."""
     lo, hi = workspace_depth_range(rig)
-    interval = (hi - lo) / (MVSNET_NUM_DEPTHS - 1)
+    interval = (hi - lo) / (MVSNET_CAM_NUM_PLANES - 1)
     s = 1.0 / L.TRAIN_DEPTH_DOWNSCALE
     K_train = scale_intrinsics(rig.K, s, s)
     for v, T in enumerate(rig.cam_T_world):
