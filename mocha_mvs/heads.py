@@ -103,7 +103,8 @@ class Recorder:
             self.record(prefix + name, value)
 
     def append(self, name: str, value: torch.Tensor, dim: int = 0) -> None:
-        """Add one slice to ``name``, a stack along ``dim`` built one slice at a time (e.g. per view)."""
+        """Add one slice to ``name``, a stack along ``dim`` (the first call's) built one slice at a time,
+        e.g. one view or one iteration per call."""
 
 
 NO_RECORDER = Recorder()
