@@ -1,8 +1,14 @@
-"""Python API: ``load_model(path)`` returns a ready (eval-mode) model from a mocha checkpoint, with the
-architecture taken from the checkpoint's embedded config (no flags).
+"""Python API: ``load_model(path_or_name)`` returns a ready (eval-mode) model from a mocha checkpoint
+or a bundled model's name (:mod:`mocha_mvs.zoo`), with the architecture taken from the checkpoint's
+embedded config (no flags); ``save_model`` writes one. Running a model on files is
+:mod:`mocha_mvs.inference` (``run_mvs``, ``run_stereo``).
 
-Heads are looked up by the name stored in the checkpoint. Another head (e.g. the MVS one) registers
-itself by adding an entry to :data:`HEADS`: ``name -> (module, config class, builder)``.
+Heads are looked up by the name stored in the checkpoint in :data:`HEADS`: ``name -> (module, config
+class, builder)``; a new head adds its entry there.
+
+>>> model = load_model("stereo-tiny-synth")
+>>> model.config.head, model.training
+('mocha_stereo', False)
 """
 
 from __future__ import annotations
@@ -15,6 +21,7 @@ import torch
 from mocha_mvs.checkpoints import load_state_strict, read_checkpoint
 from mocha_mvs.config import config_from_dict, config_to_dict
 from mocha_mvs.errors import MochaFormatError
+from mocha_mvs.zoo import resolve
 
 __all__ = ["HEADS", "load_model", "save_model"]
 
@@ -47,7 +54,6 @@ def load_model(path: str | os.PathLike, device: str | torch.device = "cpu", expe
         the model in eval mode; ``model.config`` is its resolved config.
     """
     from mocha_mvs.config import apply_overrides
-    from mocha_mvs.zoo import resolve
 
     source = resolve(path)  # a bundled model's name (mocha_mvs.zoo) or a path
     state, head, cfg_dict, _ = read_checkpoint(source)

@@ -52,8 +52,10 @@ def main() -> None:
     import torch
 
     from mocha_mvs.api import load_model
-    from mocha_mvs.demo import depth_errors, run_command
+    from mocha_mvs.demo import depth_errors
     from mocha_mvs.evaluation.dtu import evaluate_ply, load_dtu_ground_truth
+    from mocha_mvs.fusion import FusionConfig, console_log, fuse_to_ply
+    from mocha_mvs.inference import run_mvs
     from mocha_mvs.io.atomic import atomic_open
     from mocha_mvs.io.pfm import read_pfm
 
@@ -61,6 +63,9 @@ def main() -> None:
     scans = sorted(int(p.name[4:]) for p in args.heldout.glob("scan[0-9]*") if (p / "images").is_dir())
     previous = args.out / "results.json"
     results: dict[str, dict] = json.load(open(previous))["runs"] if previous.is_file() else {}
+    for r in results.values():  # files written before the MVS config's camp became camp_volume
+        if "camp" in r["switches"]:
+            r["switches"]["camp_volume"] = r["switches"].pop("camp")
     from mocha_mvs import zoo
 
     jobs = [(name, *final_checkpoint(args.runs / name), args.runs / name) for name in args.names]
@@ -74,16 +79,14 @@ def main() -> None:
             scan_dir = args.heldout / f"scan{scan}"
             mvs_dir = args.out / name / f"scan{scan}"
             t0 = time.perf_counter()
-            run_command("mvs", ["--weights", str(weights), "--scan-dir", str(scan_dir), "--out", str(mvs_dir),
-                                "--views", str(args.views), "--no-progress"])
+            run_mvs(model, scan_dir, mvs_dir, views=args.views)
             t_mvs = time.perf_counter() - t0
             ids = sorted(int(p.stem) for p in (mvs_dir / "depth_est").glob("*.pfm"))
             pred = [read_pfm(mvs_dir / "depth_est" / f"{v:08d}.pfm") for v in ids]
             gt = [read_pfm(args.heldout / "Depths_raw" / f"scan{scan}" / f"depth_map_{v:04d}.pfm") for v in ids]
             depth = depth_errors(pred, gt)
             ply = args.out / name / f"mocha{scan:03d}_l3.ply"
-            run_command("fuse", ["--scan-dir", str(scan_dir), "--depth-dir", str(mvs_dir), "--out", str(ply),
-                                 "--overwrite", "--conf-thresh", "0"])
+            fuse_to_ply(scan_dir, mvs_dir, ply, config=FusionConfig(conf_thresh=0.0), log=console_log(quiet=True))
             res = evaluate_ply(ply, load_dtu_ground_truth(args.heldout, scan), seed=0)
             per_scan.append({"scan": scan, **depth, "acc": res.acc, "comp": res.comp, "overall": res.overall,
                              "points": res.n_in, "mvs_s": t_mvs})
@@ -91,7 +94,8 @@ def main() -> None:
                   f"acc {res.acc:.3f} comp {res.comp:.3f} overall {res.overall:.3f} mm, {res.n_in} points", flush=True)
         mean = {k: float(np.mean([r[k] for r in per_scan])) for k in per_scan[0] if k != "scan"}
         results[name] = {"checkpoint": str(weights), "step": step, "params": params,
-                         "switches": {"mca": cfg.mca, "camp": cfg.camp, "remp": cfg.remp, "update": cfg.update},
+                         "switches": {"mca": cfg.mca, "camp_volume": cfg.camp_volume, "remp": cfg.remp,
+                                      "update": cfg.update},
                          "validation": last_validation(run).get("val", {}) if run else {},
                          "mean": mean, "scans": per_scan}
 
@@ -99,14 +103,14 @@ def main() -> None:
     with atomic_open(args.out / "results.json", "w") as f:
         json.dump({"heldout_scans": scans, "views": args.views, "runs": results}, f, indent=1)
     print(f"\nheld-out scans {scans} ({args.heldout}), means over scans:\n")
-    print("| run | mca | camp | remp | update | params | val abs err (mm) | depth abs err (mm) | < 2 mm (%) "
+    print("| run | mca | camp_volume | remp | update | params | val abs err (mm) | depth abs err (mm) | < 2 mm (%) "
           "| < 4 mm (%) | acc (mm) | comp (mm) | overall (mm) | points |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     order = ["igev", "igev_seed10", "mca", "mccv", "remp", "bundled"]  # the table's rows, then anything else
     for name, r in sorted(results.items(), key=lambda kv: order.index(kv[0]) if kv[0] in order else len(order)):
         s, m = r["switches"], r["mean"]
         val = r["validation"].get("abs_err_mm", float("nan"))
-        print(f"| {name} | {s['mca']} | {s['camp']} | {s['remp']} | {s['update']} | {r['params'] / 1e6:.3f} M "
+        print(f"| {name} | {s['mca']} | {s['camp_volume']} | {s['remp']} | {s['update']} | {r['params'] / 1e6:.3f} M "
               f"| {val:.2f} | {m['abs_err_mm']:.2f} | {m['pct_2mm']:.1f} | {m['pct_4mm']:.1f} | {m['acc']:.3f} "
               f"| {m['comp']:.3f} | {m['overall']:.3f} | {m['points']:.0f} |")
 
