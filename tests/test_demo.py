@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +16,9 @@ ROOT = Path(__file__).resolve().parents[1]
 # What the committed mvs-tiny-synth reaches on the held-out test scan below (docs/TRAINING.md), with a
 # margin: a regression guard, not a claim of quality.
 DEMO_OVERALL_CEILING_MM = 2.5  # measured 2.123 mm at 6 views x 4, 640x512 (2026-12-17, the committed weights)
+# bad-2 (%) of the committed stereo weights on Motorcycle, plus a margin: measured 21.9 % (2026-12-17;
+# StereoSGBM 9.3 %, the model of 2026-12-13 77.2 %).
+STEREO_DEMO_BAD2_CEILING = 24.0
 
 
 # ---- bundled models ------------------------------------------------------------------------------
@@ -182,3 +186,5 @@ def test_mocha_demo_stereo(tmp_path, capsys):
     from mocha_mvs.io.pfm import read_pfm
 
     assert read_pfm(out / "stereo" / "disp_mocha.pfm").shape == (500, 741)
+    bad2 = float(re.search(r"stereo-tiny-synth\s+EPE\s+[\d.]+ px\s+bad-2\s+([\d.]+) %", printed).group(1))
+    assert bad2 <= STEREO_DEMO_BAD2_CEILING, bad2

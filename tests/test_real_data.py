@@ -31,8 +31,9 @@ VIEWS = [0, 1, 9, 10]
 # Measured with the committed weights (docs/TRAINING.md); a floor a little below, never above.
 MASK_SHARE_FLOOR = 84.0  # measured 85.6 % (2026-12-17, the committed weights); old model 63.4 %, a plane 48.3 %
 # bad-2 (%) the committed stereo weights reach per pair, plus a margin; StereoSGBM is printed beside.
-# Measured 2026-12-13: cones 44.1, teddy 74.3, tsukuba 95.5, venus 96.1 (StereoSGBM 11.2, 14.3, 4.0, 1.3).
-BAD2_CEILING = {"tsukuba": 99.0, "venus": 99.0, "teddy": 78.0, "cones": 48.0}
+# Measured 2026-12-17 (the committed weights): cones 17.8, teddy 22.7, tsukuba 7.1, venus 5.0 (StereoSGBM
+# 11.2, 14.3, 4.0, 1.3); the model of 2026-12-13 reached 44.1, 74.3, 95.5, 96.1.
+BAD2_CEILING = {"tsukuba": 9.0, "venus": 7.0, "teddy": 25.0, "cones": 20.0}
 
 
 @pytest.fixture(scope="module")
