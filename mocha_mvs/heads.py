@@ -8,6 +8,8 @@ and the image-size rule.
 * :class:`Recorder` (does nothing, the default) and :class:`DictRecorder` (keeps every stage): a
   forward reports its stages to ``recorder.record(name, value)``, so recording needs no branch in the
   algorithm.
+* :func:`add_feature_stems`: the feature network, the two image stems and the matching descriptor
+  both heads start with; :func:`require_multiple`: the config checks both make.
 """
 
 from __future__ import annotations
@@ -17,8 +19,13 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import torch
+import torch.nn as nn
 
-__all__ = ["DIVISOR", "HeadConfig", "HeadOutput", "Recorder", "DictRecorder", "NO_RECORDER"]
+from mocha_core.extractor import Feature, MatchingDescriptor, in_stem
+from mocha_mvs.errors import MochaInputError
+
+__all__ = ["DIVISOR", "HeadConfig", "HeadOutput", "Recorder", "DictRecorder", "NO_RECORDER", "add_feature_stems",
+           "require_multiple"]
 
 # The features go down to 1/32 of the image and back up (backbone strides, hourglass skips), so both
 # heads need image sides divisible by 32 (the stereo head pads to it, the MVS head requires it).
@@ -136,3 +143,33 @@ class DictRecorder(Recorder):
     def values(self) -> dict[str, torch.Tensor]:
         stacked = {k: torch.stack(parts, dim) for k, (dim, parts) in self._stacks.items()}
         return {**self._values, **stacked}
+
+
+def require_multiple(name: str, value: int, divisor: int, why: str) -> None:
+    """Raise :class:`MochaInputError` unless ``value`` is a multiple of ``divisor``.
+
+    >>> require_multiple("max_disp", 192, 32, "the hourglass halves D/4 three times")
+    >>> require_multiple("max_disp", 100, 32, "the hourglass halves D/4 three times")
+    Traceback (most recent call last):
+    ...
+    mocha_mvs.errors.MochaInputError: max_disp must be a multiple of 32 (the hourglass halves D/4 three times), got 100
+    """
+    if value % divisor:
+        raise MochaInputError(f"{name} must be a multiple of {divisor} ({why}), got {value}")
+
+
+def add_feature_stems(head: nn.Module, *, backbone: str, backbone_channels: tuple[int, ...] | None,
+                      freeze_backbone: bool, stem2_channels: int, stem4_channels: int,
+                      match_channels: int) -> tuple[tuple[int, int, int, int], int]:
+    """Build the modules both heads start with, as ``head.feature`` (the multi-scale feature network),
+    ``head.stem_2`` and ``head.stem_4`` (the image stems at 1/2 and 1/4) and ``head.match`` (the matching
+    descriptor over the 1/4 features and stem); the attribute names are the state-dict prefixes of both
+    upstream codes. Returns the feature widths at (1/4, 1/8, 1/16, 1/32) and the width of the 1/4
+    features concatenated with the 1/4 stem.
+    """
+    head.feature = Feature(backbone, backbone_channels=backbone_channels, freeze_backbone=freeze_backbone)
+    c4, c8, c16, c32 = head.feature.channels
+    head.stem_2 = in_stem(3, stem2_channels)
+    head.stem_4 = in_stem(stem2_channels, stem4_channels)
+    head.match = MatchingDescriptor(c4 + stem4_channels, match_channels)
+    return (c4, c8, c16, c32), c4 + stem4_channels

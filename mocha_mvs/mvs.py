@@ -52,7 +52,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from mocha_core.extractor import Feature, MatchingDescriptor, in_stem
+from mocha_core.extractor import in_stem
 from mocha_core.geometry import (
     inverse_depth_hypotheses,
     projection_matrix,
@@ -69,7 +69,15 @@ from mocha_core.remp import REMP
 from mocha_core.update import build_update
 from mocha_core.upsample import ContextUpsampler
 from mocha_mvs.errors import MochaInputError
-from mocha_mvs.heads import DIVISOR, NO_RECORDER, HeadConfig, HeadOutput, Recorder
+from mocha_mvs.heads import (
+    DIVISOR,
+    NO_RECORDER,
+    HeadConfig,
+    HeadOutput,
+    Recorder,
+    add_feature_stems,
+    require_multiple,
+)
 
 __all__ = ["MVSConfig", "MochaMVS", "build_mvs", "index_to_depth", "confidence_from_volume"]
 
@@ -199,19 +207,12 @@ class MochaMVS(nn.Module):
     def __init__(self, config: MVSConfig):
         super().__init__()
         self.config = cfg = config
-        if cfg.num_depths % 8:
-            raise MochaInputError(f"num_depths must be a multiple of 8 (the hourglass halves D three times), "
-                                  f"got {cfg.num_depths}")
-        if cfg.match_channels % cfg.corr_groups:
-            raise MochaInputError(f"match_channels {cfg.match_channels} is not divisible by corr_groups "
-                                  f"{cfg.corr_groups}")
-        self.feature = Feature(cfg.backbone_name, backbone_channels=cfg.backbone_channels,
-                               freeze_backbone=cfg.freeze_backbone)
-        c4, c8, c16, c32 = self.feature.channels
-        cat4 = c4 + cfg.stem4_channels
-        self.stem_2 = in_stem(3, cfg.stem2_channels)
-        self.stem_4 = in_stem(cfg.stem2_channels, cfg.stem4_channels)
-        self.match = MatchingDescriptor(cat4, cfg.match_channels)
+        require_multiple("num_depths", cfg.num_depths, 8, "the hourglass halves D three times")
+        require_multiple("match_channels", cfg.match_channels, cfg.corr_groups, "its groups are corr_groups")
+        (c4, c8, c16, c32), cat4 = add_feature_stems(
+            self, backbone=cfg.backbone_name, backbone_channels=cfg.backbone_channels,
+            freeze_backbone=cfg.freeze_backbone, stem2_channels=cfg.stem2_channels,
+            stem4_channels=cfg.stem4_channels, match_channels=cfg.match_channels)
         self.pixel_view_weight = PixelViewWeight(num_groups=cfg.corr_groups, hidden=16, depth_chunk=cfg.depth_chunk)
         cc = cfg.cost_channels
         self.corr_stem = ConvNormAct(cfg.corr_groups, cc, 3, stride=1, padding=1, dim=3, norm="batch")

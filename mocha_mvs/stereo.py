@@ -20,7 +20,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from mocha_core.extractor import ContextNetwork, Feature, MatchingDescriptor, in_stem
+from mocha_core.extractor import ContextNetwork, in_stem
 from mocha_core.hourglass import Hourglass3D
 from mocha_core.layers import ConvNormAct, FeatureAtt
 from mocha_core.lookup import CombinedGeoEncodingVolume
@@ -30,7 +30,15 @@ from mocha_core.update import build_update, update_gates
 from mocha_core.upsample import ContextUpsampler
 from mocha_core.volumes import build_gwc_volume
 from mocha_mvs.errors import MochaInputError
-from mocha_mvs.heads import DIVISOR, NO_RECORDER, HeadConfig, HeadOutput, Recorder
+from mocha_mvs.heads import (
+    DIVISOR,
+    NO_RECORDER,
+    HeadConfig,
+    HeadOutput,
+    Recorder,
+    add_feature_stems,
+    require_multiple,
+)
 
 __all__ = ["StereoConfig", "MochaStereo", "build_stereo", "pad_to_multiple", "unpad", "official_disp_warp"]
 
@@ -128,19 +136,12 @@ class MochaStereo(nn.Module):
         super().__init__()
         self.config = config
         cfg = config
-        if cfg.max_disp % 32:
-            raise MochaInputError(f"max_disp must be a multiple of 32 (the hourglass halves D/4 three times), "
-                                  f"got {cfg.max_disp}")
-        if cfg.match_channels % cfg.gwc_groups:
-            raise MochaInputError(f"match_channels {cfg.match_channels} is not divisible by "
-                                  f"gwc_groups {cfg.gwc_groups}")
-        self.feature = Feature(cfg.backbone, backbone_channels=cfg.backbone_channels,
-                               freeze_backbone=cfg.freeze_backbone)
-        c4, c8, c16, c32 = self.feature.channels
-        cat4 = c4 + cfg.stem4_channels
-        self.stem_2 = in_stem(3, cfg.stem2_channels)
-        self.stem_4 = in_stem(cfg.stem2_channels, cfg.stem4_channels)
-        self.match = MatchingDescriptor(cat4, cfg.match_channels)
+        require_multiple("max_disp", cfg.max_disp, 32, "the hourglass halves D/4 three times")
+        require_multiple("match_channels", cfg.match_channels, cfg.gwc_groups, "its groups are gwc_groups")
+        (c4, c8, c16, c32), cat4 = add_feature_stems(
+            self, backbone=cfg.backbone, backbone_channels=cfg.backbone_channels,
+            freeze_backbone=cfg.freeze_backbone, stem2_channels=cfg.stem2_channels,
+            stem4_channels=cfg.stem4_channels, match_channels=cfg.match_channels)
         self.corr_stem = ConvNormAct(cfg.gwc_groups, cfg.gwc_groups, 3, stride=1, padding=1, dim=3, norm="batch")
         self.corr_feature_att = FeatureAtt(cv_channels=cfg.gwc_groups, feat_channels=cat4)
         # MCA's motif channels and their CAMP projection at 1/8 and 1/16, which guide the hourglass

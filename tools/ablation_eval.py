@@ -7,7 +7,7 @@ markdown table (means over the scans) and writes OUT/results.json with every per
 already in OUT/results.json are kept (so runs can be evaluated as they finish) unless named again.
 
     python tools/ablation_eval.py --runs runs/ablation --heldout runs/ablation/heldout \\
-        --names igev mca mccv remp --out runs/ablation/results
+        --names igev_s9 igev_s10 mca_s9 mca_s10 --out runs/ablation/results
 """
 
 from __future__ import annotations
@@ -63,9 +63,6 @@ def main() -> None:
     scans = sorted(int(p.name[4:]) for p in args.heldout.glob("scan[0-9]*") if (p / "images").is_dir())
     previous = args.out / "results.json"
     results: dict[str, dict] = json.load(open(previous))["runs"] if previous.is_file() else {}
-    for r in results.values():  # files written before the MVS config's camp became camp_volume
-        if "camp" in r["switches"]:
-            r["switches"]["camp_volume"] = r["switches"].pop("camp")
     from mocha_mvs import zoo
 
     jobs = [(name, *final_checkpoint(args.runs / name), args.runs / name) for name in args.names]
@@ -103,17 +100,54 @@ def main() -> None:
     with atomic_open(args.out / "results.json", "w") as f:
         json.dump({"heldout_scans": scans, "views": args.views, "runs": results}, f, indent=1)
     print(f"\nheld-out scans {scans} ({args.heldout}), means over scans:\n")
-    print("| run | mca | camp_volume | remp | update | params | val abs err (mm) | depth abs err (mm) | < 2 mm (%) "
-          "| < 4 mm (%) | acc (mm) | comp (mm) | overall (mm) | points |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-    order = ["igev", "igev_seed10", "mca", "mccv", "remp", "bundled"]  # the table's rows, then anything else
-    for name, r in sorted(results.items(), key=lambda kv: order.index(kv[0]) if kv[0] in order else len(order)):
+    print("| run | mca | camp_volume | remp | update | params | val median (mm) | depth median (mm) | depth mean (mm) "
+          "| < 2 mm (%) | < 4 mm (%) | acc (mm) | comp (mm) | overall (mm) | points |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for name, r in sorted(results.items(), key=lambda kv: _order(kv[0])):
         s, m = r["switches"], r["mean"]
-        val = r["validation"].get("abs_err_mm", float("nan"))
+        val = r["validation"].get("median_err_mm", float("nan"))
         print(f"| {name} | {s['mca']} | {s['camp_volume']} | {s['remp']} | {s['update']} | {r['params'] / 1e6:.3f} M "
-              f"| {val:.2f} | {m['abs_err_mm']:.2f} | {m['pct_2mm']:.1f} | {m['pct_4mm']:.1f} | {m['acc']:.3f} "
-              f"| {m['comp']:.3f} | {m['overall']:.3f} | {m['points']:.0f} |")
+              f"| {val:.2f} | {m['median_err_mm']:.2f} | {m['abs_err_mm']:.2f} | {m['pct_2mm']:.1f} "
+              f"| {m['pct_4mm']:.1f} | {m['acc']:.3f} | {m['comp']:.3f} | {m['overall']:.3f} | {m['points']:.0f} |")
+    rows = seed_rows(results)
+    if rows:
+        print("\nper row: mean over its seeds, and the spread (max - min) between them\n")
+        print("| row | seeds | depth median (mm) | < 4 mm (%) | overall (mm) |")
+        print("|---|---|---|---|---|")
+        for row, stats in rows.items():
+            cells = " | ".join(f"{mean:.2f} ± {spread / 2:.2f}" for mean, spread in
+                               (stats[k] for k in ("median_err_mm", "pct_4mm", "overall")))
+            print(f"| {row} | {stats['seeds']} | {cells} |")
 
+
+ROWS = ["igev", "mca", "mccv", "remp"]  # the ablation's rows in table order; anything else after them
+
+
+def _order(name: str) -> tuple[int, str]:
+    row = name.rsplit("_s", 1)[0]
+    return (ROWS.index(row) if row in ROWS else len(ROWS), name)
+
+
+def seed_rows(results: dict[str, dict]) -> dict[str, dict]:
+    """Group runs named ``ROW_sSEED`` by row: per metric, (mean over the seeds, max - min).
+
+    >>> r = {"igev_s9": {"mean": {"overall": 2.0}}, "igev_s10": {"mean": {"overall": 3.0}},
+    ...      "bundled": {"mean": {"overall": 1.0}}}
+    >>> seed_rows(r)
+    {'igev': {'seeds': 2, 'overall': (2.5, 1.0)}}
+    """
+    groups: dict[str, list[dict]] = {}
+    for name, r in sorted(results.items(), key=lambda kv: _order(kv[0])):
+        row, _, seed = name.rpartition("_s")
+        if row and seed.isdigit():
+            groups.setdefault(row, []).append(r["mean"])
+    out = {}
+    for row, means in groups.items():
+        out[row] = {"seeds": len(means)}
+        for k in means[0]:
+            v = [m[k] for m in means]
+            out[row][k] = (float(np.mean(v)), float(np.max(v) - np.min(v)))
+    return out
 
 if __name__ == "__main__":
     main()

@@ -187,13 +187,18 @@ def read_cam(path: str | os.PathLike, expect_depth_line: DepthLine | str | None 
             raise MochaFormatError(path, f"file ends early: expected {what}", last)
         return content[k]
 
-    lineno, text = take(0, "the header 'extrinsic'")
-    if text.strip().lower() != "extrinsic":
-        raise MochaFormatError(path, f"expected the header 'extrinsic', got {text.strip()!r}", lineno)
-    rows = []
-    for r in range(4):
-        lineno, text = take(1 + r, f"row {r + 1} of the 4x4 extrinsic matrix")
-        rows.append(_parse_numbers(path, lineno, text, 4, f"row {r + 1} of the 4x4 extrinsic matrix"))
+    def block(start: int, header: str, n: int, what: str) -> list:
+        """The header line at content[start], then n rows of n numbers."""
+        lineno, text = take(start, f"the header '{header}'")
+        if text.strip().lower() != header:
+            raise MochaFormatError(path, f"expected the header '{header}', got {text.strip()!r}", lineno)
+        rows = []
+        for r in range(n):
+            lineno, text = take(start + 1 + r, f"row {r + 1} of {what}")
+            rows.append(_parse_numbers(path, lineno, text, n, f"row {r + 1} of {what}"))
+        return rows
+
+    rows = block(0, "extrinsic", 4, "the 4x4 extrinsic matrix")
     cam_T_world = np.array(rows, dtype=np.float64)
     if not np.allclose(cam_T_world[3], [0, 0, 0, 1], atol=1e-6):
         raise MochaFormatError(path, f"the last extrinsic row must be '0 0 0 1', got {rows[3]}", content[4][0])
@@ -202,13 +207,7 @@ def read_cam(path: str | os.PathLike, expect_depth_line: DepthLine | str | None 
         if not np.allclose(R @ R.T, np.eye(3), atol=1e-3) or np.linalg.det(R) < 0:
             raise MochaFormatError(path, "the extrinsic rotation is not orthonormal with det +1 "
                                    "(is this a projection matrix or a camera-to-world pose?)", content[1][0])
-    lineno, text = take(5, "the header 'intrinsic'")
-    if text.strip().lower() != "intrinsic":
-        raise MochaFormatError(path, f"expected the header 'intrinsic', got {text.strip()!r}", lineno)
-    rows = []
-    for r in range(3):
-        lineno, text = take(6 + r, f"row {r + 1} of the 3x3 intrinsic matrix K")
-        rows.append(_parse_numbers(path, lineno, text, 3, f"row {r + 1} of the 3x3 intrinsic matrix K"))
+    rows = block(5, "intrinsic", 3, "the 3x3 intrinsic matrix K")
     K = np.array(rows, dtype=np.float64)
     if not np.allclose(K[2], [0, 0, 1], atol=1e-6):
         raise MochaFormatError(path, f"the last row of K must be '0 0 1', got {rows[2]}", content[8][0])

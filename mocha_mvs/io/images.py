@@ -17,6 +17,18 @@ from mocha_mvs.io.atomic import atomic_write_bytes
 __all__ = ["read_image", "read_mask", "write_image", "image_size"]
 
 
+def _imread(path: str, what: str) -> np.ndarray:
+    """The file as OpenCV decodes it, unchanged (channels BGR(A), its own bit depth); ``what`` is
+    "image" or "mask", for the messages."""
+    if not os.path.isfile(path):
+        raise MochaInputError(f"{path}: {what} not found")
+    img = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    if img is None:
+        kind = "an image" if what == "image" else "a mask image"
+        raise MochaFormatError(path, f"OpenCV cannot decode this file as {kind}")
+    return img
+
+
 def read_image(path: str | os.PathLike) -> np.ndarray:
     """Read a colour image.
 
@@ -25,11 +37,7 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
         images are scaled to 8 bits).
     """
     path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise MochaInputError(f"{path}: image not found")
-    img = cv2.imread(path, cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise MochaFormatError(path, "OpenCV cannot decode this file as an image")
+    img = _imread(path, "image")
     if img.dtype == np.uint16:
         img = (img // 257).astype(np.uint8)
     if img.dtype != np.uint8:
@@ -44,11 +52,7 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
 def read_mask(path: str | os.PathLike, threshold: int = 127) -> np.ndarray:
     """Read a mask image as H x W bool (``value > threshold`` on the first channel)."""
     path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise MochaInputError(f"{path}: mask not found")
-    img = cv2.imread(path, cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise MochaFormatError(path, "OpenCV cannot decode this file as a mask image")
+    img = _imread(path, "mask")
     if img.ndim == 3:
         img = img[:, :, 0]
     return img > threshold
