@@ -69,15 +69,7 @@ from mocha_core.remp import REMP
 from mocha_core.update import build_update
 from mocha_core.upsample import ContextUpsampler
 from mocha_mvs.errors import MochaInputError
-from mocha_mvs.heads import (
-    DIVISOR,
-    NO_RECORDER,
-    HeadConfig,
-    HeadOutput,
-    Recorder,
-    add_feature_stems,
-    require_multiple,
-)
+from mocha_mvs.heads import DIVISOR, NO_RECORDER, HeadConfig, HeadOutput, Recorder, add_feature_stems, require_multiple
 
 __all__ = ["MVSConfig", "MochaMVS", "build_mvs", "index_to_depth", "confidence_from_volume"]
 

@@ -30,15 +30,7 @@ from mocha_core.update import build_update, update_gates
 from mocha_core.upsample import ContextUpsampler
 from mocha_core.volumes import build_gwc_volume
 from mocha_mvs.errors import MochaInputError
-from mocha_mvs.heads import (
-    DIVISOR,
-    NO_RECORDER,
-    HeadConfig,
-    HeadOutput,
-    Recorder,
-    add_feature_stems,
-    require_multiple,
-)
+from mocha_mvs.heads import DIVISOR, NO_RECORDER, HeadConfig, HeadOutput, Recorder, add_feature_stems, require_multiple
 
 __all__ = ["StereoConfig", "MochaStereo", "build_stereo", "pad_to_multiple", "unpad", "official_disp_warp"]
 
