@@ -137,8 +137,7 @@ def main() -> int:
     ap.add_argument("--with-30m", action="store_true", help="also the 30 M-point case (one run; builds ~1.5 GB)")
     ap.add_argument("--dtueval", type=Path, default=None,
                     help="checkout of DTUeval-python: run its eval.py on the same cases, interleaved with ours")
-    ap.add_argument("--python", default=None, help="interpreter that runs DTUeval-python (default: this one)")
-    ap.add_argument("--ours-python", default=None, help="interpreter that runs ours (default: --python, else this one)")
+    sbs.add_interpreter_args(ap, "DTUeval-python")
     ap.add_argument("--vis", action="store_true", help="ours writes its error-coloured PLYs too, as DTUeval-python")
     args = ap.parse_args()
     if args.dtueval is not None and not (args.dtueval / "eval.py").is_file():

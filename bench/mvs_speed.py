@@ -211,8 +211,7 @@ def main() -> int:
     p.add_argument("--check-chunks", action="store_true")
     p.add_argument("--official", type=Path, default=None,
                    help="checkout of gangweiX/IGEV: time the official IGEV-MVS beside igev_mvs")
-    p.add_argument("--python", default=None, help="interpreter that runs the official code (default: this one)")
-    p.add_argument("--ours-python", default=None, help="interpreter that runs ours (default: --python, else this one)")
+    sbs.add_interpreter_args(p, "the official code")
     p.add_argument("--no-fma", action="store_true", help="skip the FMA peak and the matmul ceiling")
     p.add_argument("--no-conv", action="store_true", help="skip the ConvGRU-shaped convolution's throughput")
     p.add_argument("--ceiling-n", type=int, default=3072, help="matrix size of the measured fp32 matmul ceiling")

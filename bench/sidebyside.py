@@ -178,6 +178,13 @@ def fma_share_lines(label: str, gflop: float, seconds: float, peak: CpuPeak, cei
 # ------------------------------------------------------------------------------------- processes, stats
 
 
+def add_interpreter_args(parser: argparse.ArgumentParser, anchor: str) -> None:
+    """``--python`` (the interpreter that runs the anchor) and ``--ours-python`` (ours; default: --python)."""
+    parser.add_argument("--python", default=None, help=f"interpreter that runs {anchor} (default: this one)")
+    parser.add_argument("--ours-python", default=None,
+                        help="interpreter that runs ours (default: --python, else this one)")
+
+
 def load1() -> float:
     return os.getloadavg()[0]
 

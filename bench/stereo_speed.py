@@ -212,8 +212,7 @@ def main() -> int:
     p.add_argument("--flops", action="store_true", help="count the work instead of timing it")
     p.add_argument("--official", type=Path, default=None,
                    help="checkout of the official MoCha-Stereo repository: time it beside ours")
-    p.add_argument("--python", default=None, help="interpreter that runs the official code (default: this one)")
-    p.add_argument("--ours-python", default=None, help="interpreter that runs ours (default: --python, else this one)")
+    sbs.add_interpreter_args(p, "the official code")
     p.add_argument("--no-fma", action="store_true", help="skip the FLOP count, peak and matmul ceiling")
     p.add_argument("--ceiling-n", type=int, default=3072, help="matrix size of the measured fp32 matmul ceiling")
     p.add_argument("--_run", action="store_true", help=argparse.SUPPRESS)

@@ -107,23 +107,23 @@ def _parse_numbers(path: str, lineno: int, text: str, count: int, what: str) -> 
     if len(tokens) != count:
         raise MochaFormatError(path, f"expected {count} numbers for {what}, got {len(tokens)}: {text.strip()!r}",
                                lineno)
+    return _finite_floats(path, lineno, text, f"{count} numbers for {what}", f"in {what}")
+
+
+def _finite_floats(path: str, lineno: int, text: str, expected: str, where: str) -> list[float]:
+    """The line's tokens as floats; MochaFormatError (``expected ...`` / ``non-finite value {where}``) if not."""
     try:
-        values = [float(tok) for tok in tokens]
+        values = [float(tok) for tok in text.split()]
     except ValueError:
-        raise MochaFormatError(path, f"expected {count} numbers for {what}, got {text.strip()!r}", lineno) from None
+        raise MochaFormatError(path, f"expected {expected}, got {text.strip()!r}", lineno) from None
     if not all(np.isfinite(values)):
-        raise MochaFormatError(path, f"non-finite value in {what}: {text.strip()!r}", lineno)
+        raise MochaFormatError(path, f"non-finite value {where}: {text.strip()!r}", lineno)
     return values
 
 
 def _parse_depth_line(path: str, lineno: int, text: str) -> dict:
     tokens = text.split()
-    try:
-        values = [float(tok) for tok in tokens]
-    except ValueError:
-        raise MochaFormatError(path, f"expected numbers on the depth line, got {text.strip()!r}", lineno) from None
-    if not all(np.isfinite(values)):
-        raise MochaFormatError(path, f"non-finite value on the depth line: {text.strip()!r}", lineno)
+    values = _finite_floats(path, lineno, text, "numbers on the depth line", "on the depth line")
     if len(values) == 2:
         lo, second = values
         # The two 2-token variants are told apart by the one rule that cannot fail on valid data:
