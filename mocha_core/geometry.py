@@ -8,6 +8,10 @@ positive, x_right = x_left - d. Depth hypotheses are ordered far to near (index 
 uniform in inverse depth.
 
 Every function accepts any floating dtype and device; shapes are in the docstrings and checked.
+They run in float32 whatever autocast asks for (autocast off, float16/bfloat16 inputs promoted, float64
+kept: :func:`mocha_core.precision.float32_math`), so half inputs give float32 results: the DTU rig's
+``K @ t`` is ~1e5 even at 1/4 of 640x512, past float16's 65504, and a bfloat16 pixel coordinate near
+1600 is only known to 8 px.
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ import torch
 import torch.nn.functional as F
 
 from mocha_core.checks import check_shape
+from mocha_core.precision import float32_math
 
 __all__ = [
     "scale_intrinsics",
@@ -30,6 +35,7 @@ __all__ = [
     "inverse_depth_hypotheses",
     "plane_sweep_warp",
     "projection_matrix",
+    "relative_projection",
     "warp_by_depth",
     "disparity_to_depth",
     "depth_to_disparity",
@@ -43,6 +49,7 @@ __all__ = [
 MIN_VISIBLE_DEPTH = 1e-3
 
 
+@float32_math
 def scale_intrinsics(K, sx: float, sy: float, pixel_center: bool = True):
     """Intrinsics after resizing the image by (sx, sy) = (W'/W, H'/H).
 
@@ -56,7 +63,7 @@ def scale_intrinsics(K, sx: float, sy: float, pixel_center: bool = True):
         sx, sy: width and height ratios, new / old.
 
     Returns:
-        ... x 3 x 3, same type as ``K``.
+        ... x 3 x 3, same type as ``K`` (float32 for a float16/bfloat16 tensor).
     """
     K2 = K * 1.0
     K2[..., 0, :] = K[..., 0, :] * sx
@@ -67,6 +74,7 @@ def scale_intrinsics(K, sx: float, sy: float, pixel_center: bool = True):
     return K2
 
 
+@float32_math
 def crop_intrinsics(K, x0: float, y0: float):
     """Intrinsics after cropping the image to start at column ``x0``, row ``y0`` (any convention).
 
@@ -93,6 +101,7 @@ def pixel_grid(height: int, width: int, device=None, dtype=torch.float32) -> tor
     return torch.stack([x.reshape(-1), y.reshape(-1), torch.ones(height * width, device=device, dtype=dtype)])
 
 
+@float32_math
 def invert_pose(a_T_b: torch.Tensor) -> torch.Tensor:
     """Inverse of a rigid transform, using R^T (exact for rotations, unlike a general inverse).
 
@@ -113,6 +122,7 @@ def invert_pose(a_T_b: torch.Tensor) -> torch.Tensor:
     return out
 
 
+@float32_math
 def relative_pose(src_T_world: torch.Tensor, ref_T_world: torch.Tensor) -> torch.Tensor:
     """Transform from reference-camera to source-camera coordinates.
 
@@ -129,6 +139,7 @@ def relative_pose(src_T_world: torch.Tensor, ref_T_world: torch.Tensor) -> torch
     return src_T_world @ invert_pose(ref_T_world)
 
 
+@float32_math
 def transform_points(b_T_a: torch.Tensor, points_a: torch.Tensor) -> torch.Tensor:
     """Apply a rigid transform to points.
 
@@ -145,6 +156,7 @@ def transform_points(b_T_a: torch.Tensor, points_a: torch.Tensor) -> torch.Tenso
     return b_T_a[:, :3, :3] @ points_a + b_T_a[:, :3, 3:]
 
 
+@float32_math
 def backproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     """Lift every pixel to camera coordinates, ``X = depth * K^-1 (x, y, 1)``.
 
@@ -163,6 +175,7 @@ def backproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     return (rays * depth.reshape(b, 1, h * w)).reshape(b, 3, h, w)
 
 
+@float32_math
 def project(points_cam: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Pinhole projection.
 
@@ -184,6 +197,7 @@ def project(points_cam: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, to
     return uv, points_cam[:, 2:3]
 
 
+@float32_math
 def reproject_depth(depth_ref: torch.Tensor, K_ref: torch.Tensor, K_src: torch.Tensor,
                     src_T_ref: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Where each reference pixel lands in the source view, and at which source depth.
@@ -203,6 +217,7 @@ def reproject_depth(depth_ref: torch.Tensor, K_ref: torch.Tensor, K_src: torch.T
     return uv.reshape(b, 2, h, w), z.reshape(b, 1, h, w)
 
 
+@float32_math
 def inverse_depth_hypotheses(depth_min: torch.Tensor, depth_max: torch.Tensor, num: int) -> torch.Tensor:
     """Depth planes uniform in inverse depth, ordered far to near.
 
@@ -228,6 +243,7 @@ def _normalised_grid(uv: torch.Tensor, height: int, width: int) -> torch.Tensor:
     return torch.stack([x, y], dim=-1)
 
 
+@float32_math
 def projection_matrix(K: torch.Tensor, cam_T_world: torch.Tensor) -> torch.Tensor:
     """MVSNet-style 4 x 4 projection ``[[K @ cam_T_world[:3, :4]], [0, 0, 0, 1]]``.
 
@@ -246,6 +262,25 @@ def projection_matrix(K: torch.Tensor, cam_T_world: torch.Tensor) -> torch.Tenso
     return P
 
 
+@float32_math
+def relative_projection(src_P_world: torch.Tensor, ref_P_world: torch.Tensor) -> torch.Tensor:
+    """``P_src @ inv(P_ref)`` of two :func:`projection_matrix` results: reference pixels scaled by depth
+    (``(d x, d y, d, 1)``) to source pixels scaled by source depth; the ``src_P_ref`` of
+    :func:`plane_sweep_warp`.
+
+    Args:
+        src_P_world, ref_P_world: B x 4 x 4.
+
+    Returns:
+        src_P_ref: B x 4 x 4.
+    """
+    dims: dict[str, int] = {}
+    check_shape(src_P_world, ("B", 4, 4), "src_P_world", dims)
+    check_shape(ref_P_world, ("B", 4, 4), "ref_P_world", dims)
+    return src_P_world @ torch.linalg.inv(ref_P_world)
+
+
+@float32_math
 def plane_sweep_warp(src: torch.Tensor, K_src: torch.Tensor, K_ref: torch.Tensor, src_T_ref: torch.Tensor,
                      depths: torch.Tensor, return_mask: bool = False, src_P_ref: torch.Tensor | None = None):
     """Warp source features onto the reference view for D depth hypotheses per pixel.
@@ -307,6 +342,7 @@ def plane_sweep_warp(src: torch.Tensor, K_src: torch.Tensor, K_ref: torch.Tensor
     return warped, (visible & inside).reshape(b, d, h, w)
 
 
+@float32_math
 def warp_by_depth(src: torch.Tensor, K_src: torch.Tensor, K_ref: torch.Tensor, src_T_ref: torch.Tensor,
                   depth_ref: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Warp a source image into the reference view with a per-pixel reference depth.
@@ -327,6 +363,7 @@ def warp_by_depth(src: torch.Tensor, K_src: torch.Tensor, K_ref: torch.Tensor, s
     return warped[:, :, 0], valid
 
 
+@float32_math
 def disparity_to_depth(disparity: torch.Tensor, focal: torch.Tensor | float, baseline: torch.Tensor | float):
     """``depth = focal * baseline / disparity``; non-positive disparity gives depth 0 (invalid).
 
@@ -344,6 +381,7 @@ def disparity_to_depth(disparity: torch.Tensor, focal: torch.Tensor | float, bas
                        torch.zeros_like(disparity))
 
 
+@float32_math
 def depth_to_disparity(depth: torch.Tensor, focal: torch.Tensor | float, baseline: torch.Tensor | float):
     """Inverse of :func:`disparity_to_depth`; non-positive depth gives disparity 0.
 
@@ -361,6 +399,7 @@ def _per_batch(value, like: torch.Tensor) -> torch.Tensor:
     return v.reshape(-1, *([1] * (like.dim() - 1))) if v.dim() == 1 else v
 
 
+@float32_math
 def stereo_warp(right: torch.Tensor, disparity_left: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Warp the right image onto the left view: ``out(x, y) = right(x - d(x, y), y)``.
 
@@ -383,6 +422,7 @@ def stereo_warp(right: torch.Tensor, disparity_left: torch.Tensor) -> tuple[torc
     return warped, valid
 
 
+@float32_math
 def skew(v: torch.Tensor) -> torch.Tensor:
     """Cross-product matrix [v]_x with [v]_x u = v x u.
 
@@ -399,6 +439,7 @@ def skew(v: torch.Tensor) -> torch.Tensor:
                         torch.stack([-v[:, 1], v[:, 0], z], -1)], dim=1)
 
 
+@float32_math
 def fundamental_matrix(K_ref: torch.Tensor, K_src: torch.Tensor, src_T_ref: torch.Tensor) -> torch.Tensor:
     """Fundamental matrix with ``x_src^T F x_ref = 0`` for homogeneous pixel coordinates.
 
