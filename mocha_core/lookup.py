@@ -6,6 +6,11 @@ A lookup samples ``2r + 1`` taps at ``p / 2^i + delta`` (``delta = -r..r``) with
 and zero outside, which is what upstream's ``grid_sample(align_corners=True)`` on ``N x C x 1 x L``
 tensors does; here it is a direct gather (no normalise/unnormalise round trip, so values agree to
 float rounding, ~1e-6 relative).
+
+Everything here runs in float32 with autocast off (:func:`mocha_core.precision.float32_math`), as
+RAFT-Stereo and IGEV build and sample their pyramids outside autocast: the all-pairs correlation is a
+matmul, which autocast would run in float16/bfloat16, and a bfloat16 lookup position is coarse: an
+index of 48 is only known to 1/4 bin, a 1/4-resolution disparity of 100 px to 1/2 px.
 """
 
 from __future__ import annotations
@@ -14,11 +19,13 @@ import torch
 import torch.nn.functional as F
 
 from mocha_core.checks import check_shape
+from mocha_core.precision import float32_math
 
 __all__ = ["linear_sample_1d", "GeometryEncodingVolume", "AllPairsCorrelation", "InterleavedLookup",
            "CombinedGeoEncodingVolume"]
 
 
+@float32_math
 def linear_sample_1d(vol: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
     """Linear interpolation along the last axis with zero padding.
 
@@ -64,6 +71,7 @@ class GeometryEncodingVolume:
     inverse-depth bin) returns per level ``B x H x W x (C (2r+1))`` in channel-major order (c * (2r+1) + tap).
     """
 
+    @float32_math
     def __init__(self, volume: torch.Tensor, *, levels: int = 2, radius: int = 4):
         check_shape(volume, ("B", "C", "D", "H", "W"), "volume")
         b, c, d, h, w = volume.shape
@@ -71,6 +79,7 @@ class GeometryEncodingVolume:
         self.radius = radius
         self.pyramid = _pyramid(volume.permute(0, 3, 4, 1, 2).reshape(b * h * w, c, d), levels)  # BHW x C x D
 
+    @float32_math
     def lookup_levels(self, index: torch.Tensor) -> list[torch.Tensor]:
         b, c, _, h, w = self.shape
         check_shape(index, (b, 1, h, w), "index")
@@ -84,10 +93,11 @@ class AllPairsCorrelation:
     """Stereo all-pairs correlation ``C[b, y, x, x'] = <f_L[b, :, y, x], f_R[b, :, y, x']>`` (plain dot
     product, no 1/sqrt(C)), pooled along x'; looked up at ``x - d``.
 
-    ``fl, fr: B x C x H x W`` (fp32 recommended); ``lookup_levels(disp)``: ``disp: B x 1 x H x W`` ->
+    ``fl, fr: B x C x H x W`` (the product is taken in float32); ``lookup_levels(disp)``: ``disp: B x 1 x H x W`` ->
     per level ``B x H x W x (2r+1)``.
     """
 
+    @float32_math
     def __init__(self, fl: torch.Tensor, fr: torch.Tensor, *, levels: int = 2, radius: int = 4):
         dims: dict[str, int] = {}
         check_shape(fl, ("B", "C", "H", "W"), "fl", dims)
@@ -99,6 +109,7 @@ class AllPairsCorrelation:
         self.pyramid = _pyramid(corr.reshape(b * h * w, 1, fr.shape[-1]), levels)  # BHW x 1 x W2
         self.columns = torch.arange(w, device=fl.device, dtype=fl.dtype).view(1, 1, w).expand(b, h, w).reshape(-1, 1)
 
+    @float32_math
     def lookup_levels(self, disp: torch.Tensor) -> list[torch.Tensor]:
         b, h, w = self.shape
         check_shape(disp, (b, 1, h, w), "disp")

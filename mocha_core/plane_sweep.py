@@ -21,11 +21,13 @@ import torch.nn as nn
 from mocha_core.checks import check_shape
 from mocha_core.geometry import plane_sweep_warp
 from mocha_core.layers import ConvNormAct
+from mocha_core.precision import float32_math
 from mocha_core.volumes import groupwise_correlation
 
 __all__ = ["plane_sweep_correlation", "PixelViewWeight", "ViewWeightedAggregation"]
 
 
+@float32_math
 def plane_sweep_correlation(ref: torch.Tensor, src: torch.Tensor, K_ref: torch.Tensor, K_src: torch.Tensor,
                             src_T_ref: torch.Tensor, depths: torch.Tensor, num_groups: int = 1,
                             depth_chunk: int = 8, src_P_ref: torch.Tensor | None = None) -> torch.Tensor:
@@ -43,7 +45,9 @@ def plane_sweep_correlation(ref: torch.Tensor, src: torch.Tensor, K_ref: torch.T
             :func:`~mocha_core.geometry.plane_sweep_warp` (IGEV-MVS's float32 arithmetic).
 
     Returns:
-        ``B x G x D x H x W``; zero where the warped point falls outside the source image.
+        ``B x G x D x H x W``; zero where the warped point falls outside the source image. Float32 for
+        float16/bfloat16 descriptors, with autocast off: the warp's coordinates need it, and the update
+        operator reads these values through the lookup (the convolutions on the volume follow autocast).
 
     Example:
         >>> K = torch.tensor([[[8.0, 0, 4], [0, 8, 4], [0, 0, 1]]])
