@@ -12,6 +12,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from mocha_core.layers import Conv2x
+from mocha_core.precision import promote_half
 
 __all__ = ["context_upsample", "ContextUpsampler"]
 
@@ -56,5 +57,7 @@ class ContextUpsampler(nn.Module):
     def forward(self, low: torch.Tensor, mask_feat: torch.Tensor, stem_2x: torch.Tensor, scale: float = 4.0,
                 return_logits: bool = False):
         logits = self.head(self.conv2x(mask_feat, stem_2x))  # B x 9 x H x W
-        up = context_upsample(low * scale, F.softmax(logits, 1)).unsqueeze(1)
+        # The weights in float32 (CUDA autocast's softmax does so, CPU's does not): bfloat16 rounds each
+        # weight by up to 2^-9 of itself, which moves a 128 px disparity by up to 0.25 px.
+        up = context_upsample(promote_half(low) * scale, F.softmax(promote_half(logits), 1)).unsqueeze(1)
         return (up, logits) if return_logits else up

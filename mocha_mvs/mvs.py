@@ -57,6 +57,7 @@ from mocha_core.geometry import (
     inverse_depth_hypotheses,
     projection_matrix,
     relative_pose,
+    relative_projection,
     scale_intrinsics,
     warp_by_depth,
 )
@@ -65,6 +66,7 @@ from mocha_core.layers import ConvNormAct, FeatureAtt
 from mocha_core.lookup import GeometryEncodingVolume, InterleavedLookup
 from mocha_core.motif import MotifChannelAttention
 from mocha_core.plane_sweep import PixelViewWeight, ViewWeightedAggregation, plane_sweep_correlation
+from mocha_core.precision import float32_math, promote_half
 from mocha_core.remp import REMP
 from mocha_core.update import build_update
 from mocha_core.upsample import ContextUpsampler
@@ -256,8 +258,13 @@ class MochaMVS(nn.Module):
     def _quarter_K(self, K: torch.Tensor) -> torch.Tensor:
         return scale_intrinsics(K, 0.25, 0.25, pixel_center=self.config.k_scaling == "pixel_center")
 
+    @float32_math
     def _reconstruction_error(self, images_n, intrinsics, cam_T_world, depth_up, weights):
-        """REMP's E: view-weighted mean of (source warped by depth - reference), ``B x 3 x H x W``."""
+        """REMP's E: view-weighted mean of (source warped by depth - reference), ``B x 3 x H x W``.
+
+        In float32 with autocast off: the warp's ``K_src @ t`` at full resolution is ~6e5 mm px on DTU
+        (float16 overflows), and E is a small difference of two images.
+        """
         ref_n = images_n[:, 0]
         num = torch.zeros_like(ref_n)
         den = torch.full_like(depth_up, 1e-5)
@@ -312,7 +319,7 @@ class MochaMVS(nn.Module):
         for v in range(1, nv):
             desc = self._view_features(images_n[:, v], self.stem_2(images_n[:, v]), recorder)[2]
             src_T_ref = relative_pose(cam_T_world[:, v], cam_T_world[:, 0])
-            src_P_ref = None if P4 is None else P4[:, v] @ torch.linalg.inv(P4[:, 0])
+            src_P_ref = None if P4 is None else relative_projection(P4[:, v], P4[:, 0])
             corr = plane_sweep_correlation(ref_desc, desc, K4[:, 0], K4[:, v], src_T_ref, depths, cfg.corr_groups,
                                            cfg.depth_chunk, src_P_ref)  # B x G x D x H/4 x W/4
             weight = self.pixel_view_weight(corr)  # B x 1 x H/4 x W/4
@@ -348,7 +355,10 @@ class MochaMVS(nn.Module):
         state = self.update_block.init_state([torch.tanh(x) for x in (hidden, hidden_2, hidden_4)])
         # No context network in IGEV-MVS: the gate biases are zero (adding 0.0 leaves every value as is).
         gates = [(0.0,) * self.update_block.n_gates] * 3
-        prob = F.softmax(geo.squeeze(1), dim=1)  # B x D x H/4 x W/4
+        # The soft-argmin in float32 (CUDA autocast's softmax does so, CPU's does not): it starts the
+        # estimate that positions every lookup, and bfloat16 probabilities (each rounded by up to 2^-9 of
+        # itself) move it by up to index / 512, ~0.1 bin at the near end.
+        prob = F.softmax(promote_half(geo.squeeze(1)), dim=1)  # B x D x H/4 x W/4
         bins = torch.arange(0, d_num, 1, device=prob.device).view(1, d_num, 1, 1).float()
         index = torch.sum(bins * prob, dim=1, keepdim=True)  # B x 1 x H/4 x W/4, fractional hypothesis index
         recorder.record_many("init/", disp=index, net04=state["h"][0], net08=state["h"][1], net16=state["h"][2])

@@ -25,6 +25,7 @@ from mocha_core.hourglass import Hourglass3D
 from mocha_core.layers import ConvNormAct, FeatureAtt
 from mocha_core.lookup import CombinedGeoEncodingVolume
 from mocha_core.motif import MotifChannelAttention
+from mocha_core.precision import float32_math, promote_half
 from mocha_core.remp import REMP
 from mocha_core.update import build_update, update_gates
 from mocha_core.upsample import ContextUpsampler
@@ -87,6 +88,7 @@ def unpad(x: torch.Tensor, pads: tuple[int, int, int, int]) -> torch.Tensor:
     return x[..., top:h - bottom, left:w - right]
 
 
+@float32_math
 def official_disp_warp(img: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
     """Upstream REMP warp (AANet ``disp_warp``): sample ``img`` at ``(x - d, y)``, bilinear, border padding.
 
@@ -100,7 +102,8 @@ def official_disp_warp(img: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
         img: ``B x C x H x W``; disp: ``B x 1 x H x W``.
 
     Returns:
-        ``B x C x H x W``.
+        ``B x C x H x W``, float32 for float16/bfloat16 inputs: it runs with autocast off, since a
+        half-precision column index near 1248 is only known to 1 px (float16) or 8 px (bfloat16).
     """
     b, _, h, w = img.shape
     xs = torch.arange(w, device=img.device, dtype=img.dtype).view(1, 1, w) - disp[:, 0]  # B x H x W
@@ -207,7 +210,9 @@ class MochaStereo(nn.Module):
         gwc = self.corr_feature_att(self.corr_stem(gwc), fl0)
         motif = self.mccv({"8x": fl[1], "16x": fl[2]}, {"8x": fr[1], "16x": fr[2]})
         geo = self.cost_agg(gwc, [motif["8x"], motif["16x"], fl[3]])  # B x G x D x H/4 x W/4
-        prob = F.softmax(self.classifier(geo).squeeze(1), dim=1)  # B x D x H/4 x W/4
+        # The soft-argmin in float32 (CUDA autocast's softmax does so, CPU's does not): it positions the
+        # first lookup, and a bfloat16 disparity of 40 (1/4 resolution) is only known to 1/4 px.
+        prob = F.softmax(promote_half(self.classifier(geo).squeeze(1)), dim=1)  # B x D x H/4 x W/4
         disp_values = torch.arange(d4, device=prob.device, dtype=prob.dtype).view(1, d4, 1, 1)
         disp = (prob * disp_values).sum(1, keepdim=True)  # B x 1 x H/4 x W/4
         recorder.record_many("", feat_left_cat0=fl0, feat_left_1=fl[1], feat_left_2=fl[2], feat_left_3=fl[3],
