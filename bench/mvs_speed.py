@@ -38,7 +38,6 @@ oversubscribed and wall times mostly measure waiting.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import os
 import resource
@@ -50,6 +49,7 @@ import time
 from pathlib import Path
 
 import sidebyside as sbs
+from anchors._anchor_common import peak_rss_gb, recipe_state
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared"
@@ -78,10 +78,7 @@ def _model(config_name: str, overrides: list[str]):
     torch.manual_seed(0)
     model = MochaMVS(cfg)
     if config_name == "igev_mvs":
-        spec = importlib.util.spec_from_file_location("random_weights", SHARED / "reference" / "random_weights.py")
-        rw = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(rw)
-        official = rw.make_state_dict(rw.read_keys(SHARED / "reference" / "igev_mvs" / "keys.tsv"))
+        official = recipe_state(SHARED / "reference" / "igev_mvs" / "keys.tsv")
         _, state = convert_igev_mvs(official, "recipe", timm_stem_act=cfg.timm_stem_act)
         load_state_strict(model, state, "recipe")
     return model.eval()
@@ -116,7 +113,7 @@ def run_one(config_name: str, size: str, iters: int, threads: int, overrides: li
     torch.set_num_threads(threads)
     inputs = _inputs(size)
     model = _model(config_name, overrides)
-    rss_model = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
+    rss_model = peak_rss_gb()
     t0 = time.perf_counter()
     c0 = resource.getrusage(resource.RUSAGE_SELF)
     with torch.inference_mode():
@@ -128,7 +125,7 @@ def run_one(config_name: str, size: str, iters: int, threads: int, overrides: li
     if save:
         np.save(save, depth)
     return {"config": config_name, "size": size, "iters": iters, "threads": threads, "overrides": overrides,
-            "time_s": dt, "cpu_s": cpu, "peak_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2,
+            "time_s": dt, "cpu_s": cpu, "peak_gb": peak_rss_gb(),
             "peak_after_model_gb": rss_model, "finite": bool(np.isfinite(depth).all()),
             "depth_range": [float(depth.min()), float(depth.max())], "python": sys.executable,
             "torch": torch.__version__}

@@ -44,7 +44,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib.util
 import json
 import os
 import statistics
@@ -53,18 +52,12 @@ import tempfile
 from pathlib import Path
 
 import sidebyside as sbs
+from anchors._anchor_common import cpu_jiffies, peak_rss_gb, recipe_state
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared"
 ANCHOR = ROOT / "bench" / "anchors" / "mocha_stereo_official.py"
 FINAL_TOL = 2e-4  # ../shared/reference/mocha_stereo/README.md, 'final' at 4 iterations
-
-
-def _recipe():
-    spec = importlib.util.spec_from_file_location("random_weights", SHARED / "reference" / "random_weights.py")
-    rw = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(rw)
-    return rw
 
 
 def _config():
@@ -82,8 +75,7 @@ def _model():
     from mocha_mvs.stereo import MochaStereo
 
     cfg = _config()
-    rw = _recipe()
-    official = rw.make_state_dict(rw.read_keys(str(SHARED / "reference" / "mocha_stereo" / "keys_v1_1.tsv")))
+    official = recipe_state(SHARED / "reference" / "mocha_stereo" / "keys_v1_1.tsv")
     converted, state = convert_official(official, "recipe v1_1", iters=cfg.iters)
     if dataclasses.replace(converted, notes=cfg.notes) != cfg:
         raise SystemExit(f"configs/stereo/official_v1_1.yaml differs from the converted official config:\n"
@@ -124,33 +116,24 @@ def _run(args) -> None:
 
     torch.set_num_threads(args.threads)
     model = _model()
-    import resource
-
-    rss_model = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 ** 2
+    rss_model = peak_rss_gb()
     data = np.load(args.inputs)
     left, right = torch.from_numpy(data["left"]), torch.from_numpy(data["right"])
     with torch.inference_mode():
         model(left, right, iters=1)  # warm-up (oneDNN primitive creation, allocator)
-        busy0, hz = _cpu_jiffies()
+        busy0, hz = cpu_jiffies()
         own0 = time.process_time()
         t0 = time.perf_counter()
         out = model(left, right, iters=args.iters).estimate
         wall = time.perf_counter() - t0
         own = time.process_time() - own0
-        busy1, _ = _cpu_jiffies()
+        busy1, _ = cpu_jiffies()
     if args.save:
         np.save(args.save, out.numpy())
     print(json.dumps({"wall_s": wall, "own_cpu_s": own, "other_cpu_s": max(0.0, (busy1 - busy0) / hz - own),
-                      "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 ** 2,
+                      "peak_rss_gb": peak_rss_gb(),
                       "peak_after_model_gb": rss_model,
                       "out_mean": float(out.mean()), "python": sys.executable, "torch": torch.__version__}))
-
-
-def _cpu_jiffies() -> tuple[int, int]:
-    with open("/proc/stat") as f:
-        parts = [int(v) for v in f.readline().split()[1:]]
-    idle = parts[3] + parts[4]
-    return sum(parts) - idle, os.sysconf("SC_CLK_TCK")
 
 
 def _count(h: int, w: int, iters: int) -> dict:
