@@ -68,6 +68,11 @@ class HeadConfig:
     iters: int
     notes: str = ""
 
+    @property
+    def backbone_name(self) -> str:
+        """The :func:`mocha_core.backbones.build_backbone` name the feature network is built from."""
+        return self.backbone
+
 
 @dataclass
 class HeadOutput:
@@ -158,18 +163,17 @@ def require_multiple(name: str, value: int, divisor: int, why: str) -> None:
         raise MochaInputError(f"{name} must be a multiple of {divisor} ({why}), got {value}")
 
 
-def add_feature_stems(head: nn.Module, *, backbone: str, backbone_channels: tuple[int, ...] | None,
-                      freeze_backbone: bool, stem2_channels: int, stem4_channels: int,
-                      match_channels: int) -> tuple[tuple[int, int, int, int], int]:
-    """Build the modules both heads start with, as ``head.feature`` (the multi-scale feature network),
-    ``head.stem_2`` and ``head.stem_4`` (the image stems at 1/2 and 1/4) and ``head.match`` (the matching
-    descriptor over the 1/4 features and stem); the attribute names are the state-dict prefixes of both
-    upstream codes. Returns the feature widths at (1/4, 1/8, 1/16, 1/32) and the width of the 1/4
-    features concatenated with the 1/4 stem.
+def add_feature_stems(head: nn.Module, cfg: HeadConfig) -> tuple[tuple[int, int, int, int], int]:
+    """Build the modules both heads start with, as ``head.feature`` (the multi-scale feature network
+    ``cfg.backbone_name``), ``head.stem_2`` and ``head.stem_4`` (the image stems at 1/2 and 1/4) and
+    ``head.match`` (the matching descriptor over the 1/4 features and stem); the attribute names are
+    the state-dict prefixes of both upstream codes. Returns the feature widths at (1/4, 1/8, 1/16, 1/32)
+    and the width of the 1/4 features concatenated with the 1/4 stem.
     """
-    head.feature = Feature(backbone, backbone_channels=backbone_channels, freeze_backbone=freeze_backbone)
+    head.feature = Feature(cfg.backbone_name, backbone_channels=cfg.backbone_channels,
+                           freeze_backbone=cfg.freeze_backbone)
     c4, c8, c16, c32 = head.feature.channels
-    head.stem_2 = in_stem(3, stem2_channels)
-    head.stem_4 = in_stem(stem2_channels, stem4_channels)
-    head.match = MatchingDescriptor(c4 + stem4_channels, match_channels)
-    return (c4, c8, c16, c32), c4 + stem4_channels
+    head.stem_2 = in_stem(3, cfg.stem2_channels)
+    head.stem_4 = in_stem(cfg.stem2_channels, cfg.stem4_channels)
+    head.match = MatchingDescriptor(c4 + cfg.stem4_channels, cfg.match_channels)
+    return (c4, c8, c16, c32), c4 + cfg.stem4_channels

@@ -203,10 +203,7 @@ class MochaMVS(nn.Module):
         self.config = cfg = config
         require_multiple("num_depths", cfg.num_depths, 8, "the hourglass halves D three times")
         require_multiple("match_channels", cfg.match_channels, cfg.corr_groups, "its groups are corr_groups")
-        (c4, c8, c16, c32), cat4 = add_feature_stems(
-            self, backbone=cfg.backbone_name, backbone_channels=cfg.backbone_channels,
-            freeze_backbone=cfg.freeze_backbone, stem2_channels=cfg.stem2_channels,
-            stem4_channels=cfg.stem4_channels, match_channels=cfg.match_channels)
+        (c4, c8, c16, c32), cat4 = add_feature_stems(self, cfg)
         self.pixel_view_weight = PixelViewWeight(num_groups=cfg.corr_groups, hidden=16, depth_chunk=cfg.depth_chunk)
         cc = cfg.cost_channels
         self.corr_stem = ConvNormAct(cfg.corr_groups, cc, 3, stride=1, padding=1, dim=3, norm="batch")

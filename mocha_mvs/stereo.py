@@ -133,10 +133,7 @@ class MochaStereo(nn.Module):
         cfg = config
         require_multiple("max_disp", cfg.max_disp, 32, "the hourglass halves D/4 three times")
         require_multiple("match_channels", cfg.match_channels, cfg.gwc_groups, "its groups are gwc_groups")
-        (c4, c8, c16, c32), cat4 = add_feature_stems(
-            self, backbone=cfg.backbone, backbone_channels=cfg.backbone_channels,
-            freeze_backbone=cfg.freeze_backbone, stem2_channels=cfg.stem2_channels,
-            stem4_channels=cfg.stem4_channels, match_channels=cfg.match_channels)
+        (c4, c8, c16, c32), cat4 = add_feature_stems(self, cfg)
         self.corr_stem = ConvNormAct(cfg.gwc_groups, cfg.gwc_groups, 3, stride=1, padding=1, dim=3, norm="batch")
         self.corr_feature_att = FeatureAtt(cv_channels=cfg.gwc_groups, feat_channels=cat4)
         # MCA's motif channels and their CAMP projection at 1/8 and 1/16, which guide the hourglass
