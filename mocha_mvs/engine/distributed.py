@@ -15,7 +15,7 @@ import torch
 import torch.distributed as dist
 from torch.utils.data.distributed import DistributedSampler
 
-from mocha_mvs.errors import MochaInputError
+from mocha_mvs.device import resolve_device
 
 __all__ = ["DistContext", "setup_distributed", "teardown_distributed", "wrap_model", "unwrap",
            "ResumableDistributedSampler", "all_reduce_mean", "barrier"]
@@ -39,24 +39,12 @@ class DistContext:
         return self.world_size > 1
 
 
-def _pick_device(pref: str, local_rank: int) -> torch.device:
-    if pref == "auto":
-        pref = "cuda" if torch.cuda.is_available() else "cpu"
-    if pref.startswith("cuda"):
-        if not torch.cuda.is_available():
-            raise MochaInputError(f"device={pref!r} but CUDA is not available")
-        return torch.device("cuda", local_rank if pref == "cuda" else torch.device(pref).index or 0)
-    if pref != "cpu":
-        raise MochaInputError(f"device must be auto, cpu, cuda or cuda:N, got {pref!r}")
-    return torch.device("cpu")
-
-
 def setup_distributed(device: str = "auto") -> DistContext:
     """Read ``RANK``/``WORLD_SIZE``/``LOCAL_RANK`` (set by torchrun) and join the process group."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
-    dev = _pick_device(device, local_rank)
+    dev = resolve_device(device, local_rank=local_rank)
     if world > 1 and not dist.is_initialized():
         if dev.type == "cuda":
             torch.cuda.set_device(dev)
