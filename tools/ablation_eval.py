@@ -111,7 +111,7 @@ def main() -> None:
               f"| {m['pct_4mm']:.1f} | {m['acc']:.3f} | {m['comp']:.3f} | {m['overall']:.3f} | {m['points']:.0f} |")
     rows = seed_rows(results)
     if rows:
-        print("\nper row: mean over its seeds, and the spread (max - min) between them\n")
+        print("\nper row: mean over its seeds, ± half the spread (max - min) between them\n")
         print("| row | seeds | depth median (mm) | < 4 mm (%) | overall (mm) |")
         print("|---|---|---|---|---|")
         for row, stats in rows.items():
