@@ -19,6 +19,7 @@ import torch
 from mocha_core.checks import ShapeError
 from mocha_core.geometry import scale_intrinsics
 from mocha_mvs.cli import main
+from mocha_mvs.fusion import fuse as fuse_module
 from mocha_mvs.fusion import reference
 from mocha_mvs.fusion.analytic_scene import render_depth, scene_for_cameras
 from mocha_mvs.fusion.config import FusionConfig, levels_for
@@ -30,7 +31,15 @@ from mocha_mvs.fusion.consistency import (
     ref_pixels,
     sort_sources,
 )
-from mocha_mvs.fusion.fuse import fuse_scan
+from mocha_mvs.fusion.fuse import (
+    CUDA_CHUNK,
+    CUDA_RESIDENT_BYTES,
+    DEFAULT_CHUNK,
+    DeviceSettings,
+    device_settings,
+    fuse_scan,
+    upload,
+)
 from mocha_mvs.fusion.inputs import open_inputs
 from mocha_mvs.fusion.postprocess import postprocess
 from mocha_mvs.io.cams import CamFile, write_cam
@@ -372,6 +381,113 @@ def test_interrupted_write_leaves_no_ply(noisy_scan, tmp_path, monkeypatch):
                  "--out", str(out), "--mode", "normal"])
     assert code == 130
     assert not out.exists() and list(out.parent.iterdir()) == []
+
+
+# ---- devices: the CUDA settings, run on the CPU -----------------------------------------------------------
+
+def test_device_settings_are_chosen_by_device_type(monkeypatch):
+    from mocha_mvs.device import resolve_device
+
+    assert device_settings("cpu") == DeviceSettings(chunk=DEFAULT_CHUNK, resident_bytes=0, pin=False)
+    cuda = DeviceSettings(chunk=CUDA_CHUNK, resident_bytes=CUDA_RESIDENT_BYTES, pin=True)
+    assert device_settings(torch.device("cuda", 1)) == cuda  # a torch.device needs no GPU
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    assert device_settings(resolve_device("auto")) == cuda
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert device_settings(resolve_device("auto")).chunk == DEFAULT_CHUNK
+
+
+def _counted_fusion(noisy_scan, monkeypatch, config, **kw):
+    """fuse_scan on the CPU with ``kw``, and the views whose depth was uploaded, in order."""
+    inputs = open_inputs(noisy_scan["scan"], noisy_scan["depths"])
+    read = inputs.depth
+    uploads = []
+    monkeypatch.setattr(inputs, "depth", lambda v: uploads.append(v) or read(v))
+    return fuse_scan(inputs, config, device="cpu", keep_pixels=True, **kw), uploads, inputs.pairs
+
+
+def _same_cloud(a, b):
+    np.testing.assert_array_equal(a.pixel, b.pixel)
+    np.testing.assert_array_equal(a.xyz, b.xyz)
+    np.testing.assert_array_equal(a.rgb, b.rgb)
+    assert a.stats == b.stats and a.t == b.t
+
+
+@pytest.mark.parametrize("mode", ["dynamic", "igev"])
+def test_cuda_settings_on_the_cpu_give_the_cpu_cloud_bit_for_bit(noisy_scan, monkeypatch, mode):
+    config = FusionConfig(mode=mode)
+    cpu, cpu_uploads, pairs = _counted_fusion(noisy_scan, monkeypatch, config)
+    passes = 2 if mode == "igev" else 1  # igev checks every view once for its t, then fuses
+    assert len(cpu_uploads) == passes * sum(1 + len(s) for _, s in pairs)  # CPU: no resident copies
+    cuda, cuda_uploads, _ = _counted_fusion(noisy_scan, monkeypatch, config, chunk=CUDA_CHUNK,
+                                            resident_bytes=CUDA_RESIDENT_BYTES, pin=False)
+    _same_cloud(cuda, cpu)
+    # Resident across reference views: each depth map goes to the device once per scan.
+    assert sorted(cuda_uploads) == sorted({v for r, s in pairs for v in [r, *s]})
+    # Chunks that split the 80x60 views (~4000 checked pixels each) into 2 and ~30 parts give the same
+    # points, bit for bit: sums over sources run in one order, and no part is narrow enough for torch's
+    # small-matmul kernel (fuse._chunks).
+    assert min(s.after_confidence for s in cpu.stats) > 2048
+    for chunk in (2048, 134) if mode == "dynamic" else ():  # igev's passes run the same chunks
+        split, _, _ = _counted_fusion(noisy_scan, monkeypatch, config, chunk=chunk)
+        _same_cloud(split, cpu)
+
+
+def test_pinned_uploads_run_on_the_cpu(noisy_scan, monkeypatch):
+    pinned = []
+
+    def fake_pin(self):  # Tensor.pin_memory needs a GPU; the path around it is what is tested
+        pinned.append(self.shape)
+        return self.clone()
+
+    config = FusionConfig(mode="dynamic")
+    cpu, _, _ = _counted_fusion(noisy_scan, monkeypatch, config)
+    monkeypatch.setattr(torch.Tensor, "pin_memory", fake_pin)
+    result, uploads, pairs = _counted_fusion(noisy_scan, monkeypatch, config, resident_bytes=CUDA_RESIDENT_BYTES,
+                                             pin=True)
+    _same_cloud(result, cpu)
+    assert len(pinned) == len(uploads) + len(pairs)  # every depth map once, every confidence map once
+
+
+def test_upload_converts_on_the_device_and_copies_nothing_it_need_not():
+    array = np.arange(6, dtype=np.float32).reshape(2, 3) + 0.1
+    same = upload(array, torch.device("cpu"), torch.float32, pin=False)
+    assert same.data_ptr() == array.ctypes.data  # float32 on the CPU: the host cache's own memory
+    wide = upload(array, torch.device("cpu"), torch.float64, pin=False)
+    assert wide.dtype == torch.float64 and torch.equal(wide, torch.from_numpy(array.astype(np.float64)))
+
+
+def test_resident_depth_maps_are_a_byte_bounded_lru(noisy_scan, monkeypatch):
+    inputs = open_inputs(noisy_scan["scan"], noisy_scan["depths"])
+    one_map = inputs.size[0] * inputs.size[1] * 8  # float64
+    views = fuse_module._Views(inputs, torch.device("cpu"), torch.float64, resident_bytes=2 * one_map, pin=False)
+    read = inputs.depth
+    reads = []
+    monkeypatch.setattr(inputs, "depth", lambda v: reads.append(v) or read(v))
+    for v in (0, 1, 9, 1, 0):
+        depth = views.depth(v)
+        np.testing.assert_array_equal(depth.numpy(), read(v))
+    # 9 pushed 0 out; 1 stayed (used again), then 0 came back and pushed 9 out.
+    assert reads == [0, 1, 9, 0] and views.resident_views() == [1, 0]
+    tiny = fuse_module._Views(inputs, torch.device("cpu"), torch.float64, resident_bytes=one_map - 1, pin=False)
+    tiny.depth(0)
+    assert tiny.resident_views() == []  # a map over the budget is used, not kept
+
+
+def test_cli_precision_selects_nothing_and_device_cuda_is_refused(noisy_scan, tmp_path, capsys, monkeypatch):
+    base = ["fuse", "--scan-dir", str(noisy_scan["scan"]), "--depth-dir", str(noisy_scan["depths"]), "--device", "cpu"]
+    assert main([*base, "--out", str(tmp_path / "fp32.ply")]) == 0
+    assert "on cpu" in capsys.readouterr().out
+    assert main([*base, "--out", str(tmp_path / "bf16.ply"), "--precision", "bf16"]) == 0
+    assert "--precision bf16: fusion's checks are geometry and run in float32" in capsys.readouterr().out
+    a, b = read_ply(tmp_path / "fp32.ply"), read_ply(tmp_path / "bf16.ply")
+    np.testing.assert_array_equal(a.xyz, b.xyz)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert main([*base[:-1], "cuda", "--out", str(tmp_path / "cuda.ply")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--device cuda: torch sees no CUDA GPU" in err
+    assert not (tmp_path / "cuda.ply").exists()
 
 
 # ---- quality with the DTU evaluator on a `mocha synth` scan ---------------------------------------------

@@ -1,4 +1,11 @@
-"""``mocha fuse``: fuse the depth maps of one or more scans into binary PLY point clouds."""
+"""``mocha fuse``: fuse the depth maps of one or more scans into binary PLY point clouds.
+
+``--device`` is :mod:`mocha_mvs.device`'s (default ``auto``); the device sets the chunk size, the maps
+kept on it and the uploads (:func:`mocha_mvs.fusion.fuse.device_settings`). ``--precision`` is accepted
+so that one command line serves ``mocha mvs`` and ``mocha fuse``, but selects nothing: the checks are
+geometry (sub-pixel reprojection, relative depth errors of 1e-3) and run in float32, or float64 with
+``--float64``, whatever it says; anything but fp32 is noted once.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +14,7 @@ import os
 import re
 
 from mocha_mvs.commands.mvs import add_training_root_arguments
+from mocha_mvs.device import add_device_arguments
 
 HELP = "fuse depth maps (depth_est/, confidence/) of MVSNet-format scans into point clouds (PLY)"
 
@@ -28,7 +36,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mode", default="dynamic", choices=["normal", "dynamic", "igev"],
                    help="normal: 1 px / 0.01 / >= 3 views; dynamic (default): levels 2..10 at i/4 px, i/1300; "
                    "igev: IGEV-MVS's per-scan bisection of the dynamic thresholds (for comparability only)")
-    p.add_argument("--device", default="cpu", help="torch device: cpu or cuda (default: cpu)")
+    add_device_arguments(p, precision_help="accepted for one command line with mocha mvs, but selects nothing "
+                         "here: fusion's checks are geometry and run in float32 (float64 with --float64) whatever "
+                         "it says")
     p.add_argument("--pair", default=None, help="pair file (default: SCAN/pair.txt)")
     add_training_root_arguments(p)
     p.add_argument("--num-src", type=int, default=None, help="use at most this many ranked sources (default: all)")
@@ -86,11 +96,17 @@ def _jobs(args) -> list[tuple[str, str, str, str]]:
 def run(args: argparse.Namespace) -> int:
     import torch
 
+    from mocha_mvs.device import resolve_device
     from mocha_mvs.fusion.config import FusionConfig
     from mocha_mvs.fusion.fuse import console_log, fuse_to_ply
 
+    device = resolve_device(args.device)  # refused before any scan is looked at
     if args.threads:
         torch.set_num_threads(args.threads)
+    log = console_log(quiet=args.quiet)
+    if args.precision != "fp32":
+        log(f"--precision {args.precision}: fusion's checks are geometry and run in "
+            f"{'float64' if args.float64 else 'float32'} whatever the network's precision was")
     config = FusionConfig(mode=args.mode, pixel_thresh=args.pixel_thresh, rel_thresh=args.rel_thresh,
                           min_views=args.min_views, dynamic_t=args.dynamic_t,
                           conf_thresh=None if args.no_confidence else args.conf_thresh, num_src=args.num_src)
@@ -101,9 +117,9 @@ def run(args: argparse.Namespace) -> int:
             continue
         fused = fuse_to_ply(scan_dir, depth_dir, out, config=config, cam_dir=args.cam_dir, pair_path=args.pair,
                             rescale=args.rescale_cams, train_scan=args.train_scan, light=args.light,
-                            intrinsics_scale=args.intrinsics_scale, device=args.device,
+                            intrinsics_scale=args.intrinsics_scale, device=device,
                             dtype=torch.float64 if args.float64 else torch.float32, voxel=args.voxel,
                             outlier_neighbors=args.sor, outlier_std=args.sor_std, normals=args.normals,
-                            label=label, log=console_log(quiet=args.quiet))
+                            label=label, log=log)
         print(fused.summary())
     return 0

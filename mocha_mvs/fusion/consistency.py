@@ -33,7 +33,7 @@ from mocha_core.geometry import MIN_VISIBLE_DEPTH
 from mocha_mvs.fusion.config import DYNAMIC_PIXEL_BASE, DYNAMIC_REL_BASE
 
 __all__ = ["RefPixels", "SourceBatch", "ConsistencyErrors", "ref_pixels", "source_batch", "consistency_errors",
-           "level_pass", "dynamic_pass", "dynamic_strictness", "sort_sources"]
+           "level_pass", "dynamic_pass", "dynamic_strictness", "sort_sources", "sum_over_sources"]
 
 # Normalised grid coordinate for a point behind the source camera: -4 is 1.5 image widths outside, so
 # all four bilinear corners are outside and grid_sample returns 0. Coordinates are clamped to +-8 first
@@ -226,8 +226,27 @@ def level_pass(errors: ConsistencyErrors, levels) -> tuple[torch.Tensor, torch.T
         passed |= consistent.sum(0, dtype=torch.uint8) >= level.min_views
     if consistent is None:
         raise ValueError("at least one consistency level is needed")
-    depth_sum = torch.where(consistent, errors.depth, 0.0).sum(0)
+    depth_sum = sum_over_sources(torch.where(consistent, errors.depth, 0.0))
     return passed, depth_sum, consistent.sum(0, dtype=torch.uint8)
+
+
+def sum_over_sources(values: torch.Tensor) -> torch.Tensor:
+    """N column sums of an S x N tensor, added source after source.
+
+    Not ``values.sum(0)``: on the CPU that adds the last ``N mod 32`` columns in another order than the
+    others, so a pixel's float32 sum (and its fused point, by an ulp) would depend on where the chunk
+    boundaries fall. One fixed order makes the result independent of the chunk size, and so of the
+    device's default chunk; it costs S - 1 elementwise additions.
+
+    Example:
+        >>> sum_over_sources(torch.tensor([[1.0, 2.0], [3.0, 4.0], [5.0, 6.0]])).tolist()
+        [9.0, 12.0]
+    """
+    rows = values.unbind(0)
+    total = rows[0]
+    for row in rows[1:]:
+        total = total + row
+    return total
 
 
 def sort_sources(values: torch.Tensor) -> list[torch.Tensor]:
@@ -282,7 +301,8 @@ def dynamic_pass(errors: ConsistencyErrors, pixel_scale: float, rel_scale: float
         if i <= len(ranked):
             passed |= ranked[i - 1] < i
     consistent = score < levels[-1]
-    return passed, torch.where(consistent, errors.depth, 0.0).sum(0), consistent.sum(0, dtype=torch.uint8)
+    return (passed, sum_over_sources(torch.where(consistent, errors.depth, 0.0)),
+            consistent.sum(0, dtype=torch.uint8))
 
 
 def dynamic_strictness(errors: ConsistencyErrors, levels=range(2, 11)) -> torch.Tensor:

@@ -6,6 +6,11 @@ sources consistent at the loosest level, back-projection to world coordinates an
 reference image. Views stream through: one reference's pixels are processed in chunks of
 ``chunk`` pixels against all its sources, and depth maps sit in a byte-bounded cache.
 
+What depends on the device is :class:`DeviceSettings` (:func:`device_settings`): the chunk size, the
+bytes of depth maps kept resident on the device across reference views, and pinned non_blocking
+uploads. The arithmetic does not: ``dtype`` (float32, or float64) on every device, whatever precision
+the network ran in. Each CUDA setting can be given on the CPU too, which is how the tests run them.
+
 ``igev`` mode first stores, per pixel, the strictness at which it stops passing
 (:func:`consistency.dynamic_strictness`), bisects t on those numbers exactly as IGEV-MVS does on its
 ten full re-runs, then runs the dynamic check once more at the chosen t.
@@ -18,6 +23,7 @@ from __future__ import annotations
 import os
 import sys
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -25,6 +31,7 @@ import numpy as np
 import torch
 
 from mocha_core.geometry import transform_points
+from mocha_mvs.device import resolve_device
 from mocha_mvs.errors import MochaInputError
 from mocha_mvs.fusion.config import DYNAMIC_LEVELS, DYNAMIC_PIXEL_BASE, DYNAMIC_REL_BASE, FusionConfig, levels_for
 from mocha_mvs.fusion.consistency import (
@@ -38,12 +45,25 @@ from mocha_mvs.fusion.consistency import (
 from mocha_mvs.fusion.inputs import FusionInputs, open_inputs
 from mocha_mvs.io.ply import write_ply
 
-__all__ = ["FusionResult", "ViewStats", "FusedPly", "fuse_scan", "fuse_to_ply", "write_cloud", "official_name",
-           "console_log", "DEFAULT_CHUNK"]
+__all__ = ["FusionResult", "ViewStats", "FusedPly", "DeviceSettings", "fuse_scan", "fuse_to_ply", "write_cloud",
+           "official_name", "console_log", "device_settings", "upload", "DEFAULT_CHUNK", "CUDA_CHUNK",
+           "CUDA_RESIDENT_BYTES"]
 
-# Reference pixels per chunk: 64k x 10 sources keeps each S x N intermediate at 2.6 MB (float32), in
-# cache on the 2-core CI machine; larger chunks were 4x slower there, smaller ones no faster.
+# Reference pixels per chunk on the CPU: 64k x 10 sources keeps each S x N intermediate at 2.6 MB
+# (float32), in cache on the 2-core CI machine; larger chunks were 4x slower there, smaller ones no faster.
 DEFAULT_CHUNK = 1 << 16
+# On CUDA a chunk has only to fill the GPU within a memory bound; caches do not matter. The checks
+# hold ~12.5 S x N tensors at their peak: 50 bytes per (source, pixel) in float32, 93 in float64
+# (peak RSS of consistency_errors + dynamic_pass at S = 10, N = 2^18, on the CPU; the CUDA caching
+# allocator may round up). At 2^20 pixels and DTU's 10 sources that is ~0.5 GB (float32) / ~1 GB
+# (float64), and each kernel runs over 10 M elements instead of 0.66 M. A 1600x1152 view (1.84 M
+# pixels) then takes 2 chunks instead of 29, ~200 kernel launches instead of ~2900 (~100 a chunk).
+# Not timed here (no GPU); bench/device_check.py is where it is to be measured.
+CUDA_CHUNK = 1 << 20
+# Depth maps kept on the GPU across reference views: a source serves ~10 references, and each was
+# re-uploaded every time. DTU's 49 maps at 1600x1152 are 361 MB in float32 (723 MB in float64), so
+# 1 GiB holds a whole DTU scan; larger scans keep the most recently used maps.
+CUDA_RESIDENT_BYTES = 1 << 30
 
 
 @dataclass
@@ -90,14 +110,86 @@ def official_name(method: str, scan: int) -> str:
     return f"{method}{scan:03d}_l3.ply"
 
 
-class _Views:
-    """Tensors of the inputs on the working device, built on demand."""
+@dataclass(frozen=True)
+class DeviceSettings:
+    """How fusion uses its device.
 
-    def __init__(self, inputs: FusionInputs, device: torch.device, dtype: torch.dtype):
+    Attributes:
+        chunk: reference pixels per batch of the consistency checks.
+        resident_bytes: budget of depth maps kept on the device across reference views (0: none).
+        pin: upload through page-locked memory, non_blocking (:func:`upload`).
+    """
+
+    chunk: int
+    resident_bytes: int
+    pin: bool
+
+
+def device_settings(device: str | torch.device) -> DeviceSettings:
+    """The defaults of :func:`fuse_scan` on ``device`` (a resolved device; see the constants' notes).
+
+    >>> device_settings("cpu")
+    DeviceSettings(chunk=65536, resident_bytes=0, pin=False)
+    """
+    if torch.device(device).type == "cuda":
+        return DeviceSettings(chunk=CUDA_CHUNK, resident_bytes=CUDA_RESIDENT_BYTES, pin=True)
+    # On the CPU the host cache of FusionInputs already is the working copy (from_numpy shares its
+    # memory in float32): a second cache would only hold the maps twice.
+    return DeviceSettings(chunk=DEFAULT_CHUNK, resident_bytes=0, pin=False)
+
+
+def upload(array: np.ndarray, device: torch.device, dtype: torch.dtype, *, pin: bool) -> torch.Tensor:
+    """``array`` as a ``dtype`` tensor on ``device``, converted there after the copy.
+
+    With ``pin`` the host array is copied into page-locked memory and uploaded non_blocking: the copy
+    engine moves it by DMA while the host reads and pins the next map, where from pageable memory the
+    driver stages each copy synchronously. The pinned block is not reused before the copy has completed
+    (PyTorch's caching host allocator records the copy's stream). The float64 conversion, when asked
+    for, runs on the device, so half the bytes travel. Without ``pin`` (the CPU) a float32 array comes
+    back without a copy.
+    """
+    host = torch.from_numpy(array)
+    if pin:
+        host = host.pin_memory()
+    return host.to(device, non_blocking=pin).to(dtype)
+
+
+class _Views:
+    """Tensors of the inputs on the working device, built on demand; depth maps kept there, least
+    recently used dropped first, within ``resident_bytes``."""
+
+    def __init__(self, inputs: FusionInputs, device: torch.device, dtype: torch.dtype, *, resident_bytes: int,
+                 pin: bool):
         self.inputs, self.device, self.dtype = inputs, device, dtype
+        self.resident_bytes, self.pin = resident_bytes, pin
+        self._resident: OrderedDict[int, torch.Tensor] = OrderedDict()
+        self._resident_used = 0
 
     def depth(self, view: int) -> torch.Tensor:
-        return torch.from_numpy(self.inputs.depth(view)).to(self.device, self.dtype)
+        if view in self._resident:
+            self._resident.move_to_end(view)
+            return self._resident[view]
+        depth = upload(self.inputs.depth(view), self.device, self.dtype, pin=self.pin)
+        size = depth.numel() * depth.element_size()
+        if size <= self.resident_bytes:
+            self._resident[view] = depth
+            self._resident_used += size
+            while self._resident_used > self.resident_bytes:
+                _, old = self._resident.popitem(last=False)
+                self._resident_used -= old.numel() * old.element_size()
+        return depth
+
+    def confidence_keep(self, view: int, thresh: float) -> torch.Tensor:
+        """H x W bool, confidence above ``thresh`` (not kept: each reference reads its own once)."""
+        return upload(self.inputs.confidence(view), self.device, torch.float32, pin=self.pin) > thresh
+
+    def resident_views(self) -> list[int]:
+        """The views whose depth is on the device now, least recently used first."""
+        return list(self._resident)
+
+    def clear(self) -> None:
+        self._resident.clear()
+        self._resident_used = 0
 
     def camera(self, view: int) -> tuple[torch.Tensor, torch.Tensor]:
         K, cam_T_world = self.inputs.camera(view)
@@ -111,11 +203,29 @@ class _Views:
                             torch.stack([c[1] for c in cams]), dtype=self.dtype)
 
 
-def _keep_mask(inputs: FusionInputs, config: FusionConfig, view: int, device) -> torch.Tensor | None:
-    if not (config.uses_confidence and inputs.use_confidence):
+def _keep_mask(views: _Views, config: FusionConfig, view: int) -> torch.Tensor | None:
+    if not (config.uses_confidence and views.inputs.use_confidence):
         return None
-    conf = inputs.confidence(view)
-    return torch.from_numpy(conf).to(device) > config.conf_thresh
+    return views.confidence_keep(view, config.conf_thresh)
+
+
+def _chunks(n: int, chunk: int) -> list[tuple[int, int]]:
+    """(start, stop) of ``ceil(n / chunk)`` near-equal parts of ``n`` pixels, each at most ``chunk``.
+
+    Equal parts, not ``chunk``-sized ones and a remainder: torch's CPU batched matmul (the
+    back-projection in :func:`consistency_errors`) rounds by another kernel below ~67 columns, so a
+    small last chunk would move its points by an ulp. With every part at least ``chunk / 2`` wide, any
+    chunk of 134 or more gives the points of any other on the CPU, bit for bit (torch 2.13; the tests
+    run 134, 2048, the CPU's 2^16 and CUDA's 2^20).
+
+    >>> _chunks(10, 4)
+    [(0, 3), (3, 6), (6, 10)]
+    """
+    if n == 0:
+        return []
+    parts = -(-n // chunk)
+    bounds = [n * i // parts for i in range(parts + 1)]
+    return list(zip(bounds[:-1], bounds[1:], strict=True))
 
 
 def _check_view(views: _Views, ref: int, srcs: list[int], check, chunk: int, keep) -> tuple:
@@ -133,8 +243,8 @@ def _check_view(views: _Views, ref: int, srcs: list[int], check, chunk: int, kee
         return empty, depth.new_zeros(0), n_valid, len(ref_px)
     src = views.sources(ref, srcs)
     index, depth_avg = [], []
-    for start in range(0, len(ref_px), chunk):
-        part = ref_px.chunk(start, start + chunk)
+    for start, stop in _chunks(len(ref_px), chunk):
+        part = ref_px.chunk(start, stop)
         passed, depth_sum, count = check(consistency_errors(part, src))
         index.append(part.index[passed])
         depth_avg.append((part.depth[passed] + depth_sum[passed]) / (1 + count[passed]).to(depth_sum.dtype))
@@ -151,8 +261,8 @@ def _igev_t(views: _Views, inputs: FusionInputs, config: FusionConfig, chunk: in
         q = []
         if srcs and len(ref_px):
             src = views.sources(ref, srcs)
-            for start in range(0, len(ref_px), chunk):
-                q.append(dynamic_strictness(consistency_errors(ref_px.chunk(start, start + chunk), src)))
+            for start, stop in _chunks(len(ref_px), chunk):
+                q.append(dynamic_strictness(consistency_errors(ref_px.chunk(start, stop), src)))
         q = torch.cat(q) if q else depth.new_zeros(0)
         strictness.append((q, depth.numel()))
     lo, hi = config.igev_range
@@ -171,25 +281,33 @@ def _igev_t(views: _Views, inputs: FusionInputs, config: FusionConfig, chunk: in
 
 
 def fuse_scan(inputs: FusionInputs, config: FusionConfig, *, device: str | torch.device = "cpu",
-              dtype: torch.dtype = torch.float32, chunk: int = DEFAULT_CHUNK,
-              log: Callable[[str], None] | None = None, keep_pixels: bool = False) -> FusionResult:
+              dtype: torch.dtype = torch.float32, chunk: int | None = None, resident_bytes: int | None = None,
+              pin: bool | None = None, log: Callable[[str], None] | None = None,
+              keep_pixels: bool = False) -> FusionResult:
     """Fuse every reference view of ``inputs``.
 
     Args:
         inputs: from :func:`mocha_mvs.fusion.inputs.open_inputs`.
         config: mode and thresholds.
-        device: ``cpu`` or ``cuda``.
-        dtype: working dtype of the checks (float32; float64 for the equivalence tests).
-        chunk: reference pixels per batch.
+        device: ``auto``, ``cpu``, ``cuda`` or ``cuda:N`` (:func:`mocha_mvs.device.resolve_device`).
+        dtype: working dtype of the checks (float32; float64 for the equivalence tests), on any device.
+        chunk, resident_bytes, pin: as :class:`DeviceSettings`; None: the device's default
+            (:func:`device_settings`). On the CPU the points do not depend on them, bit for bit, for
+            any chunk of 134 pixels or more (:func:`_chunks`).
         log: receives one line per event worth telling the user (warnings included).
         keep_pixels: also return each point's pixel index (4 bytes a point; for tests and analysis).
 
     Raises:
-        MochaInputError: bad inputs, or no point survived in any view.
+        MochaInputError: bad inputs, a GPU asked for where there is none, or no point survived in any view.
     """
     log = log or (lambda msg: None)
-    device = torch.device(device)
-    views = _Views(inputs, device, dtype)
+    device = resolve_device(device)
+    defaults = device_settings(device)
+    chunk = defaults.chunk if chunk is None else chunk
+    if chunk < 1:
+        raise ValueError(f"chunk must be >= 1, got {chunk}")
+    views = _Views(inputs, device, dtype, resident_bytes=defaults.resident_bytes if resident_bytes is None
+                   else resident_bytes, pin=defaults.pin if pin is None else pin)
     t = None
     if config.mode == "normal":
         level = levels_for(config)
@@ -212,7 +330,7 @@ def fuse_scan(inputs: FusionInputs, config: FusionConfig, *, device: str | torch
     pixels = np.empty(bound if keep_pixels else 0, dtype=np.int32)
     stats, n = [], 0
     for ref, srcs in inputs.pairs:
-        keep = _keep_mask(inputs, config, ref, device)
+        keep = _keep_mask(views, config, ref)
         index, depth_avg, n_valid, n_checked = _check_view(views, ref, srcs, check, chunk, keep)
         image = inputs.image(ref)
         stats.append(ViewStats(view=ref, valid=n_valid, after_confidence=n_checked, points=int(index.numel()),
@@ -239,6 +357,7 @@ def fuse_scan(inputs: FusionInputs, config: FusionConfig, *, device: str | torch
             pixels[n:n + m] = flat
         n += m
     inputs.clear_cache()
+    views.clear()
     if n == 0:
         raise MochaInputError(f"{inputs.depth_dir}: no point survived fusion in any of the {len(inputs.pairs)} "
                               f"reference views (mode {config.mode}); check the depth maps, the cameras and "
@@ -266,7 +385,8 @@ def console_log(*, quiet: bool = False, file=None) -> Callable[[str], None]:
 
 @dataclass
 class FusedPly:
-    """What :func:`fuse_to_ply` wrote: the cloud (before post-processing) and the points in the file."""
+    """What :func:`fuse_to_ply` wrote: the cloud (before post-processing), the points in the file, and
+    the device the checks ran on."""
 
     path: str | os.PathLike
     label: str
@@ -274,12 +394,13 @@ class FusedPly:
     result: FusionResult
     points: int
     seconds: float
+    device: str = "cpu"
 
     def summary(self) -> str:
         """One line for the user (``mocha fuse`` prints it)."""
         t = "" if self.result.t is None else f", t = {self.result.t:.4g}"
         return (f"{self.label}: {self.points} points from {len(self.result.stats)} reference views (mode {self.mode}"
-                f"{t}) in {self.seconds:.1f} s -> {self.path}")
+                f"{t}) in {self.seconds:.1f} s on {self.device} -> {self.path}")
 
 
 def fuse_to_ply(scan_dir: str | os.PathLike, depth_dir: str | os.PathLike, out: str | os.PathLike, *,
@@ -297,18 +418,20 @@ def fuse_to_ply(scan_dir: str | os.PathLike, depth_dir: str | os.PathLike, out: 
             ``config.conf_thresh`` is None.
         out: the PLY file (replaced if it exists).
         config: mode and thresholds (default: :class:`FusionConfig`'s, dynamic mode).
-        device, dtype: as :func:`fuse_scan`.
+        device, dtype: as :func:`fuse_scan` (the device's chunk size, resident maps and uploads:
+            :func:`device_settings`).
         voxel, outlier_neighbors, outlier_std, normals: Open3D post-processing
             (:func:`mocha_mvs.fusion.postprocess.postprocess`); none by default.
         label: the scan's name in messages (default: the scan folder's name).
         log: receives warnings (starting with ``warning``) and notes.
 
     Raises:
-        MochaInputError: bad inputs, or no point survived in any view.
+        MochaInputError: bad inputs, a GPU asked for where there is none, or no point survived in any view.
     """
     config = FusionConfig() if config is None else config
     label = os.path.basename(os.path.normpath(scan_dir)) if label is None else label
     log = log or (lambda msg: None)
+    device = resolve_device(device)  # before anything is read
     start = time.perf_counter()
     inputs = open_inputs(scan_dir, depth_dir, cam_dir=cam_dir, pair_path=pair_path, num_src=config.num_src,
                          confidence="ignore" if config.conf_thresh is None else "auto", rescale=rescale,
@@ -325,4 +448,4 @@ def fuse_to_ply(scan_dir: str | os.PathLike, depth_dir: str | os.PathLike, out: 
                                               outlier_std=outlier_std, normals=normals, camera_centres=centres)
     write_ply(out, xyz, rgb=rgb, normals=point_normals)
     return FusedPly(path=out, label=label, mode=config.mode, result=result, points=len(xyz),
-                    seconds=time.perf_counter() - start)
+                    seconds=time.perf_counter() - start, device=str(device))
