@@ -18,6 +18,11 @@ anything is read, then the inputs, then the checkpoint, so a bad option costs no
 Every file is written atomically; a view whose outputs all exist is skipped, so an interrupted run
 resumes where it stopped. Image sizes must be multiples of 32 (:func:`target_size`).
 
+Both run where ``device`` says (:func:`mocha_mvs.device.resolve_device`; by default where a loaded
+model already is, and a checkpoint on the CPU, so a library caller's numbers do not change with the
+machine; the commands default to ``auto``) under ``precision``'s autocast; inputs go to the device,
+outputs come back as float32 numpy arrays.
+
 >>> sorted(mvs_output_paths("out", 3))
 ['cam', 'confidence', 'confidence_png', 'depth', 'depth_png']
 >>> mvs_output_paths("out", 3)["depth"]
@@ -34,6 +39,7 @@ import numpy as np
 import torch
 
 from mocha_mvs.config import check_iters, resolve_iters
+from mocha_mvs.device import autocast_context, autocast_dtype, cudnn_benchmark, resolve_device
 from mocha_mvs.errors import MochaInputError
 from mocha_mvs.heads import DIVISOR
 
@@ -51,6 +57,7 @@ class MVSRun:
         size: (W, H) of the depth maps.
         views: views per depth map (reference + sources).
         iters: update iterations run.
+        device, precision: where and in what autocast precision the network ran.
     """
 
     out: str | os.PathLike
@@ -59,21 +66,26 @@ class MVSRun:
     size: tuple[int, int] = (0, 0)
     views: int = 0
     iters: int = 0
+    device: str = "cpu"
+    precision: str = "fp32"
 
     def summary(self) -> str:
         """One line for the user (``mocha mvs`` prints it)."""
         return (f"{self.out}: {len(self.written)} depth maps at {self.size[0]}x{self.size[1]} ({self.views} views, "
-                f"{self.iters} iterations), {len(self.skipped)} already done")
+                f"{self.iters} iterations, {self.device} {self.precision}), {len(self.skipped)} already done")
 
 
 @dataclass
 class StereoRun:
     """What :func:`run_stereo` computed: ``H x W`` float32 disparity (pixels, left-referenced), the
-    iterations run and the forward's wall time (seconds)."""
+    iterations run, the forward's wall time (seconds, the copy back included), and where and in what
+    autocast precision it ran."""
 
     disparity: np.ndarray
     iters: int
     seconds: float
+    device: str = "cpu"
+    precision: str = "fp32"
 
 
 def mvs_output_paths(out: str | os.PathLike, view: int) -> dict[str, str]:
@@ -120,20 +132,32 @@ def target_size(width: int, height: int, image_size: str | tuple[int, int] | Non
     return None if (w, h) == (width, height) else (w, h)
 
 
-def _model(model, head: str) -> torch.nn.Module:
-    """A loaded model as it is; a checkpoint path or bundled name loaded, checked to be of ``head``."""
+def _placement(device, precision: str) -> torch.device | None:
+    """The resolved device (None: where the model is) after checking ``precision``; one-line errors."""
+    autocast_dtype(precision)
+    return None if device is None else resolve_device(device)
+
+
+def _model(model, head: str, device: torch.device | None) -> tuple[torch.nn.Module, torch.device]:
+    """(model, its device): a loaded model moved to ``device`` (in place, as ``Module.to`` does) or left
+    where it is; a checkpoint path or bundled name loaded on ``device`` (default the CPU), checked to be
+    of ``head``."""
     if isinstance(model, torch.nn.Module):
-        return model
+        if device is None:
+            device = next(model.parameters()).device
+        return model.to(device), device
     from mocha_mvs.api import load_model
 
-    return load_model(model, expect_head=head)
+    device = torch.device("cpu") if device is None else device
+    return load_model(model, device=device, expect_head=head), device
 
 
 def run_mvs(model, scan, out: str | os.PathLike, *, views: int = 5, iters: int | None = None,
             ref_views: list[int] | None = None, image_size: str | tuple[int, int] | None = None,
             max_size: int | None = None, cam_num_planes: int | None = None, interval_scale: float = 1.06,
             cam_dir: str | None = None, train_scan: int | None = None, light: int = 3,
-            intrinsics_scale: float | None = None, progress: bool = False) -> MVSRun:
+            intrinsics_scale: float | None = None, progress: bool = False, device: str | torch.device | None = None,
+            precision: str = "fp32", benchmark: bool = True) -> MVSRun:
     """Depth maps and confidence of the reference views of a scan, written under ``out``.
 
     Args:
@@ -150,6 +174,10 @@ def run_mvs(model, scan, out: str | os.PathLike, *, views: int = 5, iters: int |
         cam_num_planes, interval_scale: how a ``DEPTH_MIN DEPTH_INTERVAL`` cam line becomes a range
             (``cam_num_planes`` None: MVSNet's 192, :data:`~mocha_mvs.io.cams.MVSNET_CAM_NUM_PLANES`).
         progress: show a progress bar (stderr).
+        device: ``auto``, ``cpu``, ``cuda`` or ``cuda:N``; None: where ``model`` is (a checkpoint: the CPU).
+        precision: ``fp32``, ``bf16`` or ``fp16`` autocast (:mod:`mocha_mvs.device`).
+        benchmark: ``cudnn.benchmark`` during the run on CUDA (every view has one image size, so the
+            timed algorithms are reused; :func:`mocha_mvs.device.cudnn_benchmark`); no effect elsewhere.
 
     Raises:
         MochaInputError, MochaFormatError: bad options, inputs or checkpoint, before anything is written.
@@ -157,20 +185,18 @@ def run_mvs(model, scan, out: str | os.PathLike, *, views: int = 5, iters: int |
     from tqdm import tqdm
 
     from mocha_mvs.data.dtu import MVSTestDataset
-    from mocha_mvs.io.cams import MVSNET_CAM_NUM_PLANES, CamFile, DepthLine, write_cam
+    from mocha_mvs.io.cams import MVSNET_CAM_NUM_PLANES
     from mocha_mvs.io.images import image_size as read_size
-    from mocha_mvs.io.images import write_image
-    from mocha_mvs.io.pfm import write_pfm
     from mocha_mvs.io.scan import ScanLayout
     from mocha_mvs.io.train_scan import open_scan
-    from mocha_mvs.viz import colourise
 
     check_iters(iters)
+    device = _placement(device, precision)
     if views < 2:
         raise MochaInputError(f"--views must be >= 2 (a reference and a source), got {views}")
     layout = scan if isinstance(scan, ScanLayout) else open_scan(
         scan, train_scan=train_scan, light=light, cam_dir=cam_dir, intrinsics_scale=intrinsics_scale)
-    model = _model(model, "mocha_mvs")
+    model, device = _model(model, "mocha_mvs", device)
     dataset = MVSTestDataset([layout], num_views=views, ref_views=ref_views,
                              pixel_center=model.config.k_scaling == "pixel_center",
                              cam_num_planes=MVSNET_CAM_NUM_PLANES if cam_num_planes is None else cam_num_planes,
@@ -186,7 +212,8 @@ def run_mvs(model, scan, out: str | os.PathLike, *, views: int = 5, iters: int |
     dataset.image_size = target_size(w0, h0, image_size, max_size, first)
     iters = resolve_iters(model.config, iters)
 
-    run = MVSRun(out=out, size=dataset.image_size or (w0, h0), views=views, iters=iters)
+    run = MVSRun(out=out, size=dataset.image_size or (w0, h0), views=views, iters=iters, device=str(device),
+                 precision=precision)
     todo = []  # dataset indices
     for i, (_, ref, _) in enumerate(dataset.metas):
         if all(os.path.isfile(p) for p in mvs_output_paths(out, ref).values()):
@@ -194,26 +221,40 @@ def run_mvs(model, scan, out: str | os.PathLike, *, views: int = 5, iters: int |
         else:
             todo.append(i)
     bar = tqdm(todo, desc="mocha mvs", unit="view", disable=not progress)
-    for i in bar:
-        item = dataset[i]
-        ref = int(item["view_ids"][0])
-        bar.set_postfix(view=ref)
-        with torch.inference_mode():
-            pred = model(item["images"][None], item["intrinsics"][None], item["cam_T_world"][None],
-                         item["depth_min"][None].double(), item["depth_max"][None].double(), iters=iters)
-        depth = pred.depth[0, 0].numpy()
-        conf = pred.confidence[0, 0].numpy()
-        lo, hi = float(item["depth_min"]), float(item["depth_max"])
-        paths = mvs_output_paths(out, ref)
-        write_pfm(paths["depth"], depth)
-        write_pfm(paths["confidence"], conf)
-        write_image(paths["depth_png"], colourise(depth, lo, hi, depth > 0))
-        write_image(paths["confidence_png"], colourise(conf, 0.0, 1.0))
-        write_cam(paths["cam"], CamFile(K=item["intrinsics"][0].double().numpy(),
-                                        cam_T_world=item["cam_T_world"][0].double().numpy(),
-                                        depth_line=DepthLine.MIN_MAX, depth_min=lo, depth_max=hi))
-        run.written.append(ref)
+    with cudnn_benchmark(device, enabled=benchmark):
+        for i in bar:
+            item = dataset[i]
+            ref = int(item["view_ids"][0])
+            bar.set_postfix(view=ref)
+            _mvs_view(model, item, iters, device, precision, out, run)
     return run
+
+
+def _mvs_view(model, item: dict, iters: int, device: torch.device, precision: str, out, run: MVSRun) -> None:
+    """One reference view of :func:`run_mvs`: the forward on ``device``, the files written."""
+    from mocha_mvs.io.cams import CamFile, DepthLine, write_cam
+    from mocha_mvs.io.images import write_image
+    from mocha_mvs.io.pfm import write_pfm
+    from mocha_mvs.viz import colourise
+
+    ref = int(item["view_ids"][0])
+    with torch.inference_mode(), autocast_context(precision, device):
+        # The range goes in as float64: the head converts the final index to depth in float64.
+        pred = model(item["images"][None].to(device), item["intrinsics"][None].to(device),
+                     item["cam_T_world"][None].to(device), item["depth_min"][None].to(device, torch.float64),
+                     item["depth_max"][None].to(device, torch.float64), iters=iters)
+        depth = pred.depth[0, 0].float().cpu().numpy()
+        conf = pred.confidence[0, 0].float().cpu().numpy()
+    lo, hi = float(item["depth_min"]), float(item["depth_max"])
+    paths = mvs_output_paths(out, ref)
+    write_pfm(paths["depth"], depth)
+    write_pfm(paths["confidence"], conf)
+    write_image(paths["depth_png"], colourise(depth, lo, hi, depth > 0))
+    write_image(paths["confidence_png"], colourise(conf, 0.0, 1.0))
+    write_cam(paths["cam"], CamFile(K=item["intrinsics"][0].double().numpy(),
+                                    cam_T_world=item["cam_T_world"][0].double().numpy(),
+                                    depth_line=DepthLine.MIN_MAX, depth_min=lo, depth_max=hi))
+    run.written.append(ref)
 
 
 def _image(image, side: str) -> tuple[np.ndarray, str]:
@@ -225,30 +266,38 @@ def _image(image, side: str) -> tuple[np.ndarray, str]:
     return read_image(image), os.fspath(image)
 
 
-def run_stereo(model, left, right, *, iters: int | None = None) -> StereoRun:
+def run_stereo(model, left, right, *, iters: int | None = None, device: str | torch.device | None = None,
+               precision: str = "fp32", benchmark: bool = False) -> StereoRun:
     """Left-referenced disparity of a rectified pair.
 
     Args:
         model: a MoCha-Stereo model, or a checkpoint (path or bundled name) of one.
         left, right: image paths, or ``H x W x 3`` RGB arrays (values 0..255) of one size.
         iters: update iterations (default: the checkpoint's).
+        device: ``auto``, ``cpu``, ``cuda`` or ``cuda:N``; None: where ``model`` is (a checkpoint: the CPU).
+        precision: ``fp32``, ``bf16`` or ``fp16`` autocast (:mod:`mocha_mvs.device`).
+        benchmark: ``cudnn.benchmark`` during the forward on CUDA. Off by default: one pair is one
+            forward, and the feature network's convolutions would each be timed for a single use (only
+            the update operator repeats its shapes); worth it for many pairs of one size.
 
     Raises:
         MochaInputError, MochaFormatError: bad options, images of two sizes, or a bad checkpoint.
     """
     check_iters(iters)
+    device = _placement(device, precision)
     left, left_name = _image(left, "left")
     right, right_name = _image(right, "right")
     if left.shape != right.shape:
         raise MochaInputError(f"{left_name} is {left.shape[1]}x{left.shape[0]} but {right_name} is "
                               f"{right.shape[1]}x{right.shape[0]}; a rectified pair has one size")
-    model = _model(model, "mocha_stereo")
+    model, device = _model(model, "mocha_stereo", device)
     iters = resolve_iters(model.config, iters)
 
     def to_tensor(a: np.ndarray) -> torch.Tensor:  # H x W x 3 -> 1 x 3 x H x W
-        return torch.from_numpy(np.ascontiguousarray(a)).permute(2, 0, 1)[None].float()
+        return torch.from_numpy(np.ascontiguousarray(a)).permute(2, 0, 1)[None].to(device, torch.float32)
 
     t0 = time.perf_counter()
-    with torch.inference_mode():
-        disp = model(to_tensor(left), to_tensor(right), iters=iters).estimate[0, 0].numpy()
-    return StereoRun(disparity=disp, iters=iters, seconds=time.perf_counter() - t0)
+    with torch.inference_mode(), cudnn_benchmark(device, enabled=benchmark), autocast_context(precision, device):
+        disp = model(to_tensor(left), to_tensor(right), iters=iters).estimate[0, 0].float().cpu().numpy()
+    return StereoRun(disparity=disp, iters=iters, seconds=time.perf_counter() - t0, device=str(device),
+                     precision=precision)

@@ -93,7 +93,7 @@ def test_run_mvs_takes_a_loaded_model_and_a_layout(scan, weights, tmp_path):
     again = run_mvs(model, layout, tmp_path / "o", ref_views=[23], image_size=(128, 96), views=3)
     assert (again.written, again.skipped, again.iters) == ([], [23], model.config.iters)
     assert again.summary() == f"{tmp_path / 'o'}: 0 depth maps at 128x96 (3 views, {model.config.iters} " \
-                              "iterations), 1 already done"
+                              "iterations, cpu fp32), 1 already done"
 
 
 def test_mvs_errors(scan, weights, tmp_path, capsys):

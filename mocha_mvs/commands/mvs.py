@@ -13,11 +13,16 @@ resumes where it stopped. Image sizes must be multiples of 32: use the files' si
 ``--image-size WxH`` (DTU test set: ``1600x1152``, as IGEV-MVS), or ``--max-size N`` (longest side at
 most N, each side rounded down to a multiple of 32). Resizing changes the aspect ratio as IGEV-MVS
 does (no crop) and scales K by the model's convention.
+
+``--device`` (default ``auto``: the GPU if torch sees one) and ``--precision`` (default ``fp32``) are
+:mod:`mocha_mvs.device`'s; on CUDA the run sets ``cudnn.benchmark`` (one image size for every view).
 """
 
 from __future__ import annotations
 
 import argparse
+
+from mocha_mvs.device import add_device_arguments
 
 HELP = "multi-view depth maps (and confidence) for the reference views of an MVSNet-format scan"
 
@@ -41,6 +46,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(min + interval * scale * (N - 1); default MVSNet's 192); not the network's planes")
     p.add_argument("--interval-scale", type=float, default=1.06,
                    help="interval scale for such a line (1.06, the MVSNet/IGEV-MVS DTU test setting)")
+    add_device_arguments(p)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -68,6 +74,7 @@ def run(args: argparse.Namespace) -> int:
     res = run_mvs(args.weights, args.scan_dir, args.out, views=args.views, iters=args.iters, ref_views=args.ref_views,
                   image_size=args.image_size, max_size=args.max_size, cam_num_planes=args.cam_num_planes,
                   interval_scale=args.interval_scale, cam_dir=args.cam_dir, train_scan=args.train_scan,
-                  light=args.light, intrinsics_scale=args.intrinsics_scale, progress=not args.no_progress)
+                  light=args.light, intrinsics_scale=args.intrinsics_scale, progress=not args.no_progress,
+                  device=args.device, precision=args.precision)
     print(res.summary())
     return 0
