@@ -21,11 +21,16 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+from mocha_mvs.device import autocast_dtype, resolve_device
 from mocha_mvs.errors import MochaInputError
 from mocha_mvs.io.atomic import atomic_open
+
+if TYPE_CHECKING:
+    import torch
 
 __all__ = ["DEMO_SEED", "DEMO_SCAN", "MVSDemoResult", "StereoDemoResult", "run_mvs_demo", "run_stereo_demo",
            "depth_errors", "sgbm_disparity", "fill_holes", "mask_share"]
@@ -151,7 +156,8 @@ def mask_share(xyz: np.ndarray, cameras: list, masks: list[np.ndarray]) -> dict[
 def run_mvs_demo(out: str | os.PathLike, weights: str = "mvs-tiny-synth", size: tuple[int, int] = DEMO_SIZE,
                  views: int = 10, src_views: int = 5, seed: int = DEMO_SEED, iters: int | None = None,
                  threads: int | None = None, conf_thresh: float = 0.0,
-                 say: Callable[[str], None] = print) -> MVSDemoResult:
+                 say: Callable[[str], None] = print, *, device: str | torch.device = "cpu",
+                 precision: str = "fp32") -> MVSDemoResult:
     """Synthetic scan -> depth maps -> fused cloud -> DTU evaluation, writing everything under ``out``.
 
     Args:
@@ -166,6 +172,9 @@ def run_mvs_demo(out: str | os.PathLike, weights: str = "mvs-tiny-synth", size: 
         conf_thresh: fusion keeps pixels with confidence above this (``mocha fuse --conf-thresh``); 0 by
             default because the bundled tiny model's confidence is not calibrated (median ~0.18).
         say: where progress lines go.
+        device: where the network and fusion run (``auto``, ``cpu``, ``cuda``, ``cuda:N``).
+        precision: the network's autocast precision (``fp32``, ``bf16``, ``fp16``); fusion is geometry
+            and stays float32.
     """
     import torch
 
@@ -179,6 +188,8 @@ def run_mvs_demo(out: str | os.PathLike, weights: str = "mvs-tiny-synth", size: 
     from mocha_mvs.io.images import read_image, write_image
     from mocha_mvs.io.pfm import read_pfm
 
+    device = resolve_device(device)  # a GPU that is not there fails before anything is written
+    autocast_dtype(precision)
     if threads:
         torch.set_num_threads(threads)
     out = Path(out)
@@ -201,7 +212,8 @@ def run_mvs_demo(out: str | os.PathLike, weights: str = "mvs-tiny-synth", size: 
             f"objects {', '.join(s.objects[1:])}")
 
         t0 = time.perf_counter()
-        print(run_mvs(weights_file, scan_dir, mvs_dir, views=src_views, iters=iters).summary(), file=log)
+        print(run_mvs(weights_file, scan_dir, mvs_dir, views=src_views, iters=iters, device=device,
+                      precision=precision).summary(), file=log)
         seconds["mvs"] = time.perf_counter() - t0
         ids = sorted(int(p.stem) for p in (mvs_dir / "depth_est").glob("*.pfm"))
         pred = [read_pfm(mvs_dir / "depth_est" / f"{v:08d}.pfm") for v in ids]
@@ -213,7 +225,7 @@ def run_mvs_demo(out: str | os.PathLike, weights: str = "mvs-tiny-synth", size: 
             f"{depth['coverage']:.1f} % of GT pixels")
 
         t0 = time.perf_counter()
-        print(fuse_to_ply(scan_dir, mvs_dir, fused, config=FusionConfig(conf_thresh=conf_thresh),
+        print(fuse_to_ply(scan_dir, mvs_dir, fused, config=FusionConfig(conf_thresh=conf_thresh), device=device,
                           log=console_log(file=log)).summary(), file=log)
         seconds["fuse"] = time.perf_counter() - t0
 
@@ -304,11 +316,13 @@ def fill_holes(disp: np.ndarray) -> np.ndarray:
 
 
 def run_stereo_demo(out: str | os.PathLike, weights: str = "stereo-tiny-synth", iters: int | None = None,
-                    threads: int | None = None, say: Callable[[str], None] = print) -> StereoDemoResult:
+                    threads: int | None = None, say: Callable[[str], None] = print, *,
+                    device: str | torch.device = "cpu", precision: str = "fp32") -> StereoDemoResult:
     """The stereo model and StereoSGBM on skimage's Motorcycle; writes PFM/PNG disparities under ``out/stereo``.
 
     Both are scored on every GT pixel: SGBM's holes are filled with :func:`fill_holes` (its density and
-    its bad-2 on its own pixels are printed beside).
+    its bad-2 on its own pixels are printed beside). ``device`` and ``precision`` are the model's
+    (:func:`mocha_mvs.inference.run_stereo`); SGBM runs on the CPU.
     """
     import torch
 
@@ -322,6 +336,8 @@ def run_stereo_demo(out: str | os.PathLike, weights: str = "stereo-tiny-synth", 
         import skimage.data
     except ImportError:
         raise MochaInputError("mocha demo --stereo needs scikit-image: pip install -e '.[demo]'") from None
+    device = resolve_device(device)
+    autocast_dtype(precision)
     if threads:
         torch.set_num_threads(threads)
     out = Path(out)
@@ -333,7 +349,7 @@ def run_stereo_demo(out: str | os.PathLike, weights: str = "stereo-tiny-synth", 
     gt = gt.astype(np.float64)
     valid = np.isfinite(gt) & (gt > 0)
     h, w = gt.shape
-    mocha = run_stereo(weights, left, right, iters=iters)
+    mocha = run_stereo(weights, left, right, iters=iters, device=device, precision=precision)
     pred = mocha.disparity
     seconds["mocha"] = mocha.seconds
     t0 = time.perf_counter()
@@ -364,7 +380,7 @@ def run_stereo_demo(out: str | os.PathLike, weights: str = "stereo-tiny-synth", 
                                 f"{sg['bad_2.0']:.1f} % (holes filled; density {density:.1f} %)")
     write_image(files["summary"], fig)
     say(f"{weights:18s} EPE {m['epe']:6.2f} px  bad-2 {m['bad_2.0']:5.1f} %  ({mocha.iters} iterations, "
-        f"{seconds['mocha']:.1f} s)")
+        f"{mocha.device} {mocha.precision}, {seconds['mocha']:.1f} s)")
     say(f"{'StereoSGBM':18s} EPE {sg['epe']:6.2f} px  bad-2 {sg['bad_2.0']:5.1f} %  (holes filled; density "
         f"{density:.1f} %, bad-2 on its own pixels {sg['bad_2.0_own_pixels']:.1f} %; {seconds['sgbm']:.1f} s)")
     return StereoDemoResult(size=(w, h), metrics=metrics, sgbm_density=density, seconds=seconds, files=files)

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import argparse
 
+from mocha_mvs.device import add_device_arguments
+
 HELP = "run the main job end to end on a held-out synthetic scan (or, with --stereo, on a real stereo pair)"
 
 
@@ -30,6 +32,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "confidence is not calibrated, median ~0.18, so fusion relies on geometric consistency; "
                         "mocha fuse's own default is 0.3)")
     p.add_argument("--iters", type=int, default=None, help="update iterations (default: the checkpoint's)")
+    add_device_arguments(p)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
 
 
@@ -43,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     if args.stereo:
         res = run_stereo_demo(args.out, weights=args.weights or "stereo-tiny-synth", iters=args.iters,
-                              threads=args.threads)
+                              threads=args.threads, device=args.device, precision=args.precision)
         print(f"wrote {res.files['mocha_png']}, disp_sgbm.png, disp_gt.png, summary.png "
               f"({time.perf_counter() - t0:.1f} s in all)")
         return 0
@@ -59,7 +62,8 @@ def run(args: argparse.Namespace) -> int:
         raise MochaInputError(f"--src-views {args.src_views}: expected 2..--views ({args.views})")
     res = run_mvs_demo(args.out, weights=args.weights or "mvs-tiny-synth", size=(w, h), views=args.views,
                        src_views=args.src_views, seed=DEMO_SEED if args.seed is None else args.seed,
-                       iters=args.iters, threads=args.threads, conf_thresh=args.conf_thresh)
+                       iters=args.iters, threads=args.threads, conf_thresh=args.conf_thresh, device=args.device,
+                       precision=args.precision)
     s = res.seconds
     print(f"DTU evaluation (mm): acc {res.acc:.3f}  comp {res.comp:.3f}  overall {res.overall:.3f}")
     print(f"time (s): synth {s['synth']:.1f}  mvs {s['mvs']:.1f}  fuse {s['fuse']:.1f}  eval {s['eval']:.1f}  "
