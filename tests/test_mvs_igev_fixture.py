@@ -9,8 +9,6 @@ network (all keys) and the timm 0.5.4 one (the ``timm054/*`` keys).
 
 from __future__ import annotations
 
-import importlib.util
-import json
 from pathlib import Path
 
 import numpy as np
@@ -18,48 +16,26 @@ import pytest
 import torch
 
 from mocha_mvs.api import load_model, save_model
-from mocha_mvs.checkpoints import load_state_strict
 from mocha_mvs.cli import main
 from mocha_mvs.convert_igev_mvs import convert_igev_mvs
 from mocha_mvs.errors import MochaFormatError
-from mocha_mvs.heads import DictRecorder
-from mocha_mvs.mvs import MochaMVS
+from mocha_mvs.testing import fixtures as ref
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
-REF = SHARED / "reference" / "igev_mvs"
-
-
-def _recipe():
-    spec = importlib.util.spec_from_file_location("random_weights", SHARED / "reference" / "random_weights.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+REF = Path(__file__).resolve().parents[1].parent / "shared" / "reference"
 
 
 @pytest.fixture(scope="module")
 def fixture():
-    data = np.load(REF / "fixture.npz")
-    meta = json.loads((REF / "fixture.json").read_text())
-    return {k: data[k] for k in data.files}, meta
+    return ref.igev_fixture(REF)
 
 
 @pytest.fixture(scope="module")
 def official_state():
-    rw = _recipe()
-    state = rw.make_state_dict(rw.read_keys(REF / "keys.tsv"), seed=0, gain=1.0)
-    return {"module." + k: v for k, v in state.items()}
-
-
-def _inputs(fx):
-    images = torch.from_numpy(fx["input/imgs_uint8"]).float() / 255.0  # V x 3 x H x W in [0, 1]
-    return (images[None], torch.from_numpy(fx["input/K"])[None], torch.from_numpy(fx["input/E"])[None],
-            torch.from_numpy(fx["input/depth_min"]), torch.from_numpy(fx["input/depth_max"]))
+    return ref.official_state(REF, "igev_mvs/keys.tsv")
 
 
 def _model(official_state, tmp_path, timm_stem_act: bool):
-    config, state = convert_igev_mvs(official_state, "recipe", timm_stem_act=timm_stem_act, iters=4)
-    model = MochaMVS(config)
-    load_state_strict(model, state, "converted")
+    config, model = ref.igev_model(official_state, timm_stem_act=timm_stem_act, iters=4)
     path = tmp_path / f"igev_mvs_{timm_stem_act}.safetensors"
     save_model(path, model, source="test")
     loaded = load_model(path, expect_head="mocha_mvs")
@@ -69,33 +45,16 @@ def _model(official_state, tmp_path, timm_stem_act: bool):
 
 
 def _compare(rec: dict, fx: dict, meta: dict, prefix: str = "") -> list[str]:
-    failures, checked = [], 0
-    for key, value in rec.items():
-        name = prefix + key
-        if name not in fx:
-            continue
-        ref = fx[name]
-        ours = value.detach().double().numpy()
-        assert ours.size == ref.size, f"{name}: {value.shape} vs {ref.shape}"
-        ours = ours.reshape(ref.shape)
-        thr = meta["keys"][key].get("max_abs_diff_threads2") or 0.0
-        tol = 10 * max(thr, 1e-6 * float(np.abs(ref).max()))
-        diff = float(np.abs(ours - ref).max())
-        checked += 1
-        if not diff <= tol:
-            failures.append(f"{name}: max|a-b| {diff:.3g} > {tol:.3g}")
-    assert checked > 0
-    return failures
+    errors = ref.igev_stage_errors(rec, fx, meta, prefix)
+    assert errors, "no recorded stage is in the fixture"
+    return ref.failures(errors)
 
 
 def test_igev_mvs_every_stage_timm_0_6(fixture, official_state, tmp_path):
     fx, meta = fixture
     torch.manual_seed(0)
     model = _model(official_state, tmp_path, timm_stem_act=True)
-    recorder = DictRecorder()
-    with torch.no_grad():
-        out = model(*_inputs(fx), iters=4, recorder=recorder)
-    rec = {**recorder.values, "out_iters4/disp_up": out.estimate, "out_iters4/depth": out.depth}
+    rec, out = ref.run_igev(model, ref.igev_inputs(fx), iters=4)
     fixture_keys = {k for k in fx if not k.startswith(("input/", "timm054/", "out_iters1/"))}
     assert fixture_keys <= set(rec), f"stages not recorded: {sorted(fixture_keys - set(rec))}"
     assert _compare(rec, fx, meta) == []
@@ -107,19 +66,14 @@ def test_igev_mvs_every_stage_timm_0_6(fixture, official_state, tmp_path):
 def test_igev_mvs_test_mode_one_iteration(fixture, official_state, tmp_path):
     fx, meta = fixture
     model = _model(official_state, tmp_path, timm_stem_act=True)
-    with torch.no_grad():
-        out = model(*_inputs(fx), iters=1)
-    rec = {"out_iters1/disp_up": out.estimate, "out_iters1/depth": out.depth}
+    rec, _ = ref.run_igev(model, ref.igev_inputs(fx), iters=1, record=False)
     assert _compare(rec, fx, meta) == []
 
 
 def test_igev_mvs_timm_0_5_4(fixture, official_state, tmp_path):
     fx, meta = fixture
     model = _model(official_state, tmp_path, timm_stem_act=False)
-    recorder = DictRecorder()
-    with torch.no_grad():
-        out = model(*_inputs(fx), iters=4, recorder=recorder)
-    rec = {**recorder.values, "out_iters4/disp_up": out.estimate, "out_iters4/depth": out.depth}
+    rec, out = ref.run_igev(model, ref.igev_inputs(fx), iters=4)
     timm_keys = [k[len("timm054/"):] for k in fx if k.startswith("timm054/") and "out_iters1" not in k]
     assert set(timm_keys) <= set(rec)
     assert _compare({k: rec[k] for k in timm_keys}, fx, meta, prefix="timm054/") == []
