@@ -29,7 +29,9 @@ TARGET_S = {"normal": 10.0, "dynamic": 30.0}
 TARGET_GB = 4.0
 
 
-def make_scan(root: Path, num_views: int, width: int, height: int, seed: int = 0) -> None:
+def make_scan(root: Path, num_views: int, width: int, height: int, seed: int = 0, dtu: Path = DTU) -> None:
+    """Write ``root/scan`` (cams, JPEG images, pair.txt) and ``root/depths`` (depth and confidence maps) of
+    the analytic scene for the first ``num_views`` reference views of ``dtu``'s pair.txt."""
     from mocha_core.geometry import scale_intrinsics
     from mocha_mvs.fusion.analytic_scene import render_depth, scene_for_cameras
     from mocha_mvs.io.cams import CamFile, read_cam, write_cam
@@ -38,9 +40,9 @@ def make_scan(root: Path, num_views: int, width: int, height: int, seed: int = 0
     from mocha_mvs.io.pfm import write_pfm
 
     rng = np.random.default_rng(seed)
-    pairs = read_pair(DTU / "pair.txt")
+    pairs = read_pair(dtu / "pair.txt")
     views = pairs.refs[:num_views]
-    cams = {v: read_cam(DTU / "cams_full" / f"{v:08d}_cam.txt") for v in pairs.refs}
+    cams = {v: read_cam(dtu / "cams_full" / f"{v:08d}_cam.txt") for v in pairs.refs}
     scene = scene_for_cameras([c.cam_T_world for c in cams.values()])
     for v in views:
         K = scale_intrinsics(cams[v].K, width / 1600, height / 1200)
