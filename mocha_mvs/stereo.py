@@ -20,6 +20,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from mocha_core.batchnorm import freeze_batchnorm
 from mocha_core.extractor import ContextNetwork, in_stem
 from mocha_core.hourglass import Hourglass3D
 from mocha_core.layers import ConvNormAct, FeatureAtt
@@ -158,10 +159,9 @@ class MochaStereo(nn.Module):
         self.REMP = REMP(error_channels=3, image_channels=3, channels=32) if cfg.remp else None
 
     def freeze_bn(self) -> None:
-        """Put every 2-D BatchNorm in eval mode (upstream training does this; BN3d keeps training)."""
-        for m in self.modules():
-            if isinstance(m, nn.BatchNorm2d):
-                m.eval()
+        """Put every 2-D BatchNorm in eval mode, also after a SyncBatchNorm conversion by
+        :func:`mocha_core.batchnorm.convert_sync_batchnorm` (upstream training does this; BN3d keeps training)."""
+        freeze_batchnorm(self, "bn2d")
 
     def _refine(self, disp_up: torch.Tensor, left_n: torch.Tensor, right_n: torch.Tensor, recorder: Recorder):
         d = -disp_up if self.config.remp_negate_input else disp_up

@@ -78,8 +78,9 @@ class TrainConfig:
     variance 1 whatever the activations are, so every BatchNorm2d would be a fixed affine map and the
     2-D networks would train without normalisation (measured: the tiny MVS head then learns matching
     about half as fast, docs/TRAINING.md). ``sync_bn``: SyncBatchNorm under multi-GPU DDP
-    (CUDA only; CPU/gloo DDP keeps per-process statistics). ``steps`` counts optimizer steps;
-    ``batch_size`` is per process.
+    (CUDA only; CPU/gloo DDP keeps per-process statistics); ``freeze_bn`` applies to the converted
+    layers as to the BatchNorms they replaced. ``steps`` counts optimizer steps; ``batch_size`` is per
+    process.
     """
 
     head: Literal["mocha_stereo", "mocha_mvs"] = "mocha_mvs"

@@ -15,6 +15,7 @@ import torch
 import torch.distributed as dist
 from torch.utils.data.distributed import DistributedSampler
 
+from mocha_core.batchnorm import convert_sync_batchnorm
 from mocha_mvs.device import resolve_device
 
 __all__ = ["DistContext", "setup_distributed", "teardown_distributed", "wrap_model", "unwrap",
@@ -62,7 +63,8 @@ def wrap_model(model: torch.nn.Module, ctx: DistContext, sync_bn: bool) -> torch
     if not ctx.distributed:
         return model
     if sync_bn and ctx.device.type == "cuda":
-        model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
+        # mocha_core's conversion records what each layer was, so freeze_bn "bn2d" still finds the 2-D ones.
+        model = convert_sync_batchnorm(model)
     ids = [ctx.device.index] if ctx.device.type == "cuda" else None
     return torch.nn.parallel.DistributedDataParallel(model, device_ids=ids)
 

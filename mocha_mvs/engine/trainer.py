@@ -26,6 +26,7 @@ import time
 
 import torch
 
+from mocha_core.batchnorm import freeze_batchnorm
 from mocha_mvs.config import apply_overrides, config_from_dict, config_to_dict, load_config
 from mocha_mvs.engine import checkpoint as ck
 from mocha_mvs.engine.config import TrainConfig, resolve_model_config_path
@@ -54,18 +55,6 @@ def resolve_freeze_bn(cfg: TrainConfig) -> str:
     if cfg.freeze_bn != "auto":
         return cfg.freeze_bn
     return "bn2d" if cfg.init_checkpoint else "none"
-
-
-def freeze_batchnorm(model: torch.nn.Module, mode: str) -> None:
-    """Put BatchNorm layers in eval mode after ``model.train()``: ``bn2d`` (upstream ``freeze_bn``), ``all``."""
-    if mode == "none":
-        return
-    if mode not in ("bn2d", "all"):
-        raise ValueError(f"freeze_bn {mode!r}: resolve 'auto' with resolve_freeze_bn first")
-    kinds = (torch.nn.BatchNorm2d,) if mode == "bn2d" else (torch.nn.modules.batchnorm._BatchNorm,)
-    for m in model.modules():
-        if isinstance(m, kinds):
-            m.eval()
 
 
 class _Run:
