@@ -79,7 +79,9 @@ class TrainConfig:
     2-D networks would train without normalisation (measured: the tiny MVS head then learns matching
     about half as fast, docs/TRAINING.md). ``sync_bn``: SyncBatchNorm under multi-GPU DDP
     (CUDA only; CPU/gloo DDP keeps per-process statistics); ``freeze_bn`` applies to the converted
-    layers as to the BatchNorms they replaced. ``steps`` counts optimizer steps; ``batch_size`` is per
+    layers as to the BatchNorms they replaced. ``dist_timeout_min``: under DDP, how long a rank waits in
+    any collective (gradient all-reduce, barrier) before the run fails instead of hanging; it must cover
+    rank 0's validation and checkpoint writes. ``steps`` counts optimizer steps; ``batch_size`` is per
     process.
     """
 
@@ -101,6 +103,7 @@ class TrainConfig:
     seed: int = 0
     deterministic: bool = False
     device: str = "auto"
+    dist_timeout_min: float = 30.0
     threads: int = 0
     out_dir: str = "runs/train"
     ckpt_every: int = 1000

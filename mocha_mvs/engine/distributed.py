@@ -2,13 +2,18 @@
 and the few collectives the trainer needs. One process without ``torchrun`` is the same code with a
 world of size 1 (no process group), so single- and multi-process runs draw identical batches.
 
-Devices come from ``LOCAL_RANK`` (never hard-coded ids, never ``CUDA_VISIBLE_DEVICES`` set by us);
-backend NCCL on CUDA, gloo on CPU.
+Placement (:func:`context_from_env`): rank ``r`` of a node runs on GPU ``LOCAL_RANK`` for ``--device``
+``cuda`` or ``auto``, on the CPU for ``cpu``; an explicit ``cuda:N`` is refused under several processes
+(it would put every rank on the same GPU; restrict the GPUs with ``CUDA_VISIBLE_DEVICES`` instead).
+Backend NCCL on CUDA, gloo on CPU, with an explicit timeout for every collective (``dist_timeout_min``
+of the training config).
 """
 
 from __future__ import annotations
 
+import datetime
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import torch
@@ -17,12 +22,13 @@ from torch.utils.data.distributed import DistributedSampler
 
 from mocha_core.batchnorm import convert_sync_batchnorm
 from mocha_mvs.device import resolve_device
+from mocha_mvs.errors import MochaInputError
 
-__all__ = ["DistContext", "setup_distributed", "teardown_distributed", "wrap_model", "unwrap",
+__all__ = ["DistContext", "context_from_env", "setup_distributed", "teardown_distributed", "wrap_model", "unwrap",
            "ResumableDistributedSampler", "all_reduce_mean", "barrier"]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class DistContext:
     """Rank, world size and the device of this process."""
 
@@ -40,17 +46,61 @@ class DistContext:
         return self.world_size > 1
 
 
-def setup_distributed(device: str = "auto") -> DistContext:
-    """Read ``RANK``/``WORLD_SIZE``/``LOCAL_RANK`` (set by torchrun) and join the process group."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    rank = int(os.environ.get("RANK", "0"))
-    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
-    dev = resolve_device(device, local_rank=local_rank)
-    if world > 1 and not dist.is_initialized():
-        if dev.type == "cuda":
-            torch.cuda.set_device(dev)
-        dist.init_process_group(backend="nccl" if dev.type == "cuda" else "gloo")
+def _env_int(env: Mapping[str, str], key: str, default: int) -> int:
+    text = env.get(key, "")
+    if text == "":
+        return default
+    try:
+        return int(text)
+    except ValueError:
+        raise MochaInputError(f"environment {key}={text!r}: expected an integer (torchrun sets it)") from None
+
+
+def context_from_env(device: str = "auto", env: Mapping[str, str] | None = None) -> DistContext:
+    """Rank, world and device of this process from ``RANK``/``WORLD_SIZE``/``LOCAL_RANK`` (torchrun's
+    variables; ``os.environ`` by default). Joins no process group, so it is testable on its own.
+
+    Raises:
+        MochaInputError: ``cuda:N`` under several processes, CUDA under several processes without
+            ``LOCAL_RANK``, or more processes on this node than GPUs.
+    """
+    env = os.environ if env is None else env
+    world = _env_int(env, "WORLD_SIZE", 1)
+    rank = _env_int(env, "RANK", 0)
+    local_rank = _env_int(env, "LOCAL_RANK", 0)
+    if world < 1 or not 0 <= rank < world or local_rank < 0:
+        raise MochaInputError(f"environment RANK={rank} WORLD_SIZE={world} LOCAL_RANK={local_rank}: expected "
+                              "0 <= RANK < WORLD_SIZE and LOCAL_RANK >= 0")
+    text = str(device)
+    if world > 1:
+        if text.startswith("cuda:"):
+            raise MochaInputError(f"--device {text} under {world} processes would put every rank on that GPU; use "
+                                  "--device cuda (rank LOCAL_RANK on GPU LOCAL_RANK) and choose the GPUs with "
+                                  "CUDA_VISIBLE_DEVICES")
+        wants_cuda = text == "cuda" or (text == "auto" and torch.cuda.is_available())
+        if wants_cuda and "LOCAL_RANK" not in env:
+            raise MochaInputError(f"WORLD_SIZE={world} without LOCAL_RANK: start multi-GPU runs with torchrun, "
+                                  "which tells each process its GPU")
+        if wants_cuda and torch.cuda.is_available() and local_rank >= torch.cuda.device_count():
+            raise MochaInputError(f"LOCAL_RANK={local_rank} but torch sees {torch.cuda.device_count()} GPUs: start "
+                                  "at most one process per GPU (torchrun --nproc_per_node)")
+    dev = resolve_device(text, local_rank=local_rank)
     return DistContext(rank=rank, world_size=world, local_rank=local_rank, device=dev)
+
+
+def setup_distributed(device: str = "auto", timeout_min: float = 30.0) -> DistContext:
+    """:func:`context_from_env`, then join the process group of a multi-process run.
+
+    ``timeout_min``: how long any collective (barrier, gradient all-reduce, gather) may wait for the
+    slowest rank before the run fails instead of hanging.
+    """
+    ctx = context_from_env(device)
+    if ctx.distributed and not dist.is_initialized():
+        if ctx.device.type == "cuda":
+            torch.cuda.set_device(ctx.device)
+        dist.init_process_group(backend="nccl" if ctx.device.type == "cuda" else "gloo",
+                                timeout=datetime.timedelta(minutes=timeout_min))
+    return ctx
 
 
 def teardown_distributed(ctx: DistContext) -> None:

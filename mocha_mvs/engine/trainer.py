@@ -46,8 +46,8 @@ __all__ = ["train", "prepare", "freeze_batchnorm", "resolve_freeze_bn"]
 
 # Keys a resumed run may change; everything else must match the checkpoint (architecture, data, optimiser).
 RESUMABLE_OVERRIDES = ("steps", "out_dir", "ckpt_every", "keep_last", "val_every", "log_every", "image_every",
-                       "tensorboard", "progress", "threads", "device", "data.num_workers", "data.root",
-                       "data.val_root", "data.val_max_items")
+                       "tensorboard", "progress", "threads", "device", "dist_timeout_min", "data.num_workers",
+                       "data.root", "data.val_root", "data.val_max_items")
 
 
 def resolve_freeze_bn(cfg: TrainConfig) -> str:
@@ -116,7 +116,9 @@ def prepare(config_path: str | None, overrides: list[str] | None = None, resume:
         model_cfg_path = resolve_model_config_path(cfg.model_config, config_path)
     if cfg.steps < 1 or cfg.batch_size < 1:
         raise MochaInputError(f"steps and batch_size must be >= 1, got {cfg.steps} and {cfg.batch_size}")
-    ctx = ctx or setup_distributed(cfg.device)
+    if not cfg.dist_timeout_min > 0:
+        raise MochaInputError(f"dist_timeout_min must be > 0 minutes, got {cfg.dist_timeout_min}")
+    ctx = ctx or setup_distributed(cfg.device, timeout_min=cfg.dist_timeout_min)
     task = make_task(cfg, model_cfg_path)
     # The resolved config carries the full head config, so a checkpoint never depends on other files.
     cfg = config_from_dict(TrainConfig, {**config_to_dict(cfg), "model": task.resolved_model_dict(),
