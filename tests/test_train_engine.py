@@ -3,6 +3,7 @@
 * the instant configs train and their validation metric improves, and their checkpoints load;
 * a run killed with SIGKILL and resumed logs the losses of an uninterrupted run (CPU, deterministic);
 * a 2-process gloo DDP run logs the losses of one process with the doubled batch;
+* validation sharded over ranks gives the metrics of one process (issue 18);
 * bad input fails before any step and overwrites nothing.
 """
 
@@ -169,6 +170,31 @@ def test_two_process_gloo_ddp_matches_one_process_with_the_doubled_batch(synth_r
     assert sorted(a) == sorted(b) == [1, 2, 3]
     np.testing.assert_allclose([b[s] for s in (1, 2, 3)], [a[s] for s in (1, 2, 3)], rtol=2e-4)
     assert a[3] != a[1]  # the steps did change the weights
+
+
+@pytest.mark.parametrize("config", [STEREO, MVS])
+def test_validation_sharded_over_ranks_gives_the_metrics_of_one_process(synth_root, tmp_path, config):
+    import contextlib
+
+    import torch
+
+    from mocha_mvs.engine.trainer import _val_loader, in_item_order, prepare, validate_model
+
+    run = prepare(config, [f"data.root={synth_root}", f"out_dir={tmp_path}", "data.val_max_items=5"])
+    torch.manual_seed(0)
+    model = run.task.build_model().eval()
+    one = validate_model(run, model, contextlib.nullcontext)
+    assert one["n_valid"] > 0
+    indices = list(range(min(5, len(run.val_ds))))
+    assert len(indices) >= 3
+    for world in (2, 3):
+        shards = []
+        for rank in range(world):
+            mine = indices[rank::world]
+            items = run.task.validation_items(model, _val_loader(run, mine), run.ctx.device, contextlib.nullcontext)
+            shards.append(list(zip(mine, items)))
+        # Bit for bit: medians and means need every pixel, in the one-process order.
+        assert run.task.summarise(in_item_order(shards[::-1])) == one, world
 
 
 def test_bad_inputs_fail_before_any_step_and_overwrite_nothing(synth_root, tmp_path, capsys):

@@ -80,8 +80,8 @@ class TrainConfig:
     about half as fast, docs/TRAINING.md). ``sync_bn``: SyncBatchNorm under multi-GPU DDP
     (CUDA only; CPU/gloo DDP keeps per-process statistics); ``freeze_bn`` applies to the converted
     layers as to the BatchNorms they replaced. ``dist_timeout_min``: under DDP, how long a rank waits in
-    any collective (gradient all-reduce, barrier) before the run fails instead of hanging; it must cover
-    rank 0's validation and checkpoint writes. ``steps`` counts optimizer steps; ``batch_size`` is per
+    any collective (gradient all-reduce, barrier, the validation gather) before the run fails instead of
+    hanging; it must cover rank 0's checkpoint writes. ``steps`` counts optimizer steps; ``batch_size`` is per
     process.
     """
 

@@ -25,7 +25,7 @@ from mocha_mvs.device import resolve_device
 from mocha_mvs.errors import MochaInputError
 
 __all__ = ["DistContext", "context_from_env", "setup_distributed", "teardown_distributed", "wrap_model", "unwrap",
-           "ResumableDistributedSampler", "all_reduce_mean", "barrier"]
+           "ResumableDistributedSampler", "all_reduce_mean", "barrier", "gather_to_main", "broadcast_from_main"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -158,3 +158,21 @@ def all_reduce_mean(value: torch.Tensor, ctx: DistContext) -> torch.Tensor:
 def barrier(ctx: DistContext) -> None:
     if ctx.distributed:
         dist.barrier()
+
+
+def gather_to_main(obj, ctx: DistContext) -> list | None:
+    """Every rank's (picklable) ``obj``, in rank order, on rank 0; ``None`` on the other ranks."""
+    if not ctx.distributed:
+        return [obj]
+    out = [None] * ctx.world_size if ctx.is_main else None
+    dist.gather_object(obj, out, dst=0)
+    return out
+
+
+def broadcast_from_main(obj, ctx: DistContext):
+    """Rank 0's (picklable) ``obj`` on every rank."""
+    if not ctx.distributed:
+        return obj
+    box = [obj if ctx.is_main else None]
+    dist.broadcast_object_list(box, src=0)
+    return box[0]

@@ -50,6 +50,19 @@ class Task(ABC):
     def resolved_model_dict(self) -> dict:
         return config_to_dict(self.model_config)
 
+    def validate(self, model, loader, device, autocast) -> dict[str, float]:
+        """Validation metrics over the loader's items: :meth:`summarise` of :meth:`validation_items`."""
+        return self.summarise(self.validation_items(model, loader, device, autocast))
+
+    @abstractmethod
+    def validation_items(self, model, loader, device, autocast) -> list:
+        """One picklable record per item, in loader order; records of several loaders (the ranks'
+        shards of one validation set) put back in item order summarise to the metrics of one loader."""
+
+    @abstractmethod
+    def summarise(self, items: list) -> dict[str, float]:
+        """The metrics of the items' records (pixel-pooled, so every pixel counts once)."""
+
 
 def _to(batch: dict, device: torch.device) -> dict:
     return {k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
@@ -89,16 +102,25 @@ class StereoTask(Task):
         return loss, scalars, {"disp_pred": out.estimate[0].detach().float(), "disp_gt": b["disp"][0]}
 
     @torch.no_grad()
-    def validate(self, model, loader, device, autocast) -> dict[str, float]:
-        from mocha_mvs.evaluation.metrics import StereoEvaluator
+    def validation_items(self, model, loader, device, autocast) -> list[tuple[np.ndarray, np.ndarray]]:
+        from mocha_mvs.evaluation.metrics import disparity_errors
 
-        ev = StereoEvaluator(max_disp=self.cfg.max_disp)
+        items = []
         for batch in loader:
             b = _to(batch, device)
             with autocast():
                 pred = model(b["left"], b["right"], iters=self.cfg.val_iters, test_mode=True).estimate
             for i in range(pred.shape[0]):
-                ev.process(pred[i, 0].float(), b["disp"][i, 0], b["valid"][i, 0])
+                items.append(disparity_errors(pred[i, 0].float(), b["disp"][i, 0], b["valid"][i, 0],
+                                              self.cfg.max_disp))
+        return items
+
+    def summarise(self, items: list[tuple[np.ndarray, np.ndarray]]) -> dict[str, float]:
+        from mocha_mvs.evaluation.metrics import StereoEvaluator
+
+        ev = StereoEvaluator(max_disp=self.cfg.max_disp)
+        for err, gt in items:
+            ev.add(err, gt)
         return ev.evaluate()
 
     @staticmethod
@@ -166,15 +188,18 @@ class MVSTask(Task):
         return loss, scalars, {"n_pred": out.estimate[0].detach().float(), "n_gt": gt[0] * b["mask"][0]}
 
     @torch.no_grad()
-    def validate(self, model, loader, device, autocast) -> dict[str, float]:
-        errors = []
+    def validation_items(self, model, loader, device, autocast) -> list[torch.Tensor]:
+        items = []
         for batch in loader:
             b = _to(batch, device)
             with autocast():
                 out = self._forward(model, b, self.cfg.val_iters, test_mode=True)
-            depth = out.depth
-            errors.append((depth.float() - b["depth"]).abs()[b["mask"]].cpu())
-        err = torch.cat(errors) if errors else torch.zeros(0)
+            err = (out.depth.float() - b["depth"]).abs()
+            items.extend(err[i][b["mask"][i]].cpu() for i in range(err.shape[0]))
+        return items
+
+    def summarise(self, items: list[torch.Tensor]) -> dict[str, float]:
+        err = torch.cat(items) if items else torch.zeros(0)
         n = err.numel()
         if n == 0:
             return {"abs_err_mm": math.nan, "median_err_mm": math.nan, "pct_2mm": math.nan, "pct_4mm": math.nan,

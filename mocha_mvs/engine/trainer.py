@@ -35,6 +35,8 @@ from mocha_mvs.engine.distributed import (
     ResumableDistributedSampler,
     all_reduce_mean,
     barrier,
+    broadcast_from_main,
+    gather_to_main,
     setup_distributed,
     teardown_distributed,
     wrap_model,
@@ -42,7 +44,7 @@ from mocha_mvs.engine.distributed import (
 from mocha_mvs.engine.tasks import finite_or_none, make_task
 from mocha_mvs.errors import MochaFormatError, MochaInputError
 
-__all__ = ["train", "prepare", "freeze_batchnorm", "resolve_freeze_bn"]
+__all__ = ["train", "prepare", "freeze_batchnorm", "resolve_freeze_bn", "validate_model", "in_item_order"]
 
 # Keys a resumed run may change; everything else must match the checkpoint (architecture, data, optimiser).
 RESUMABLE_OVERRIDES = ("steps", "out_dir", "ckpt_every", "keep_last", "val_every", "log_every", "image_every",
@@ -235,11 +237,33 @@ def _loader(ds, sampler, batch_size: int, num_workers: int, seed: int, drop_last
                                        persistent_workers=False)
 
 
-def _val_loader(run: _Run):
-    ds = run.val_ds
-    if run.cfg.data.val_max_items:
-        ds = torch.utils.data.Subset(ds, list(range(min(len(ds), run.cfg.data.val_max_items))))
-    return torch.utils.data.DataLoader(ds, batch_size=1, shuffle=False, num_workers=min(2, run.cfg.data.num_workers))
+def _val_loader(run: _Run, indices: list[int]):
+    return torch.utils.data.DataLoader(torch.utils.data.Subset(run.val_ds, indices), batch_size=1, shuffle=False,
+                                       num_workers=min(2, run.cfg.data.num_workers))
+
+
+def validate_model(run: _Run, model: torch.nn.Module, autocast) -> dict:
+    """The validation metrics of ``model`` (in eval mode) on every rank.
+
+    Under DDP rank r validates items r, r + world, ...; rank 0 puts the ranks' per-item records back in
+    item order and summarises them, so the metrics are those of one process validating every item
+    (medians included), and broadcasts them. One process validates as :meth:`Task.validate` does.
+    """
+    ctx, task = run.ctx, run.task
+    n = len(run.val_ds)
+    indices = list(range(min(n, run.cfg.data.val_max_items) if run.cfg.data.val_max_items else n))
+    if not ctx.distributed:
+        return task.validate(model, _val_loader(run, indices), ctx.device, autocast)
+    mine = indices[ctx.rank::ctx.world_size]
+    items = task.validation_items(model, _val_loader(run, mine), ctx.device, autocast)
+    shards = gather_to_main(list(zip(mine, items)), ctx)
+    metrics = task.summarise(in_item_order(shards)) if ctx.is_main else None
+    return broadcast_from_main(metrics, ctx)
+
+
+def in_item_order(shards: list[list[tuple[int, object]]]) -> list:
+    """The records of the ranks' ``(item index, record)`` shards, in item order."""
+    return [record for _, record in sorted((pair for shard in shards for pair in shard), key=lambda pair: pair[0])]
 
 
 def _collate_safe(item: dict) -> dict:
@@ -330,18 +354,20 @@ def _train(run: _Run) -> dict:
                 "scaler": scaler.state_dict() if scaler.is_enabled() else {}, "rng": ck.rng_state(),
                 "best": best, "last_val": last_val, "config": config_to_dict(cfg)}
 
-    def validate() -> dict | None:
+    def validate() -> dict:
         nonlocal best
-        metrics = None
+        model.eval()
+        t0 = time.time()
+        metrics = finite_or_none(validate_model(run, model, autocast))
+        # Every rank holds the same metrics, so `best` agrees on all of them; only rank 0 writes.
+        value = metrics.get(task.primary_metric)
+        improved = value is not None and (best is None or value < best["value"])
+        if improved:
+            best = {"metric": task.primary_metric, "value": value, "step": step}
         if ctx.is_main:
-            model.eval()
-            t0 = time.time()
-            metrics = finite_or_none(task.validate(model, _val_loader(run), ctx.device, autocast))
             logger.record({"step": step, "val": metrics, "val_s": round(time.time() - t0, 3)})
             logger.scalars("val", metrics, step)
-            value = metrics.get(task.primary_metric)
-            if value is not None and (best is None or value < best["value"]):
-                best = {"metric": task.primary_metric, "value": value, "step": step}
+            if improved:
                 ck.update_best(cfg.out_dir, model, state_dict(metrics))
         barrier(ctx)
         return metrics

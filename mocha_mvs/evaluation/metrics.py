@@ -97,9 +97,13 @@ class StereoEvaluator:
         self._gt: list[np.ndarray] = []
 
     def process(self, pred, gt, valid=None) -> None:
-        err, g = disparity_errors(pred, gt, valid, self.max_disp)
+        self.add(*disparity_errors(pred, gt, valid, self.max_disp))
+
+    def add(self, err: np.ndarray, gt: np.ndarray) -> None:
+        """Pool the pixels of one image as :func:`disparity_errors` returns them (e.g. computed in
+        another process)."""
         self._err.append(err)
-        self._gt.append(g)
+        self._gt.append(gt)
 
     def evaluate(self) -> dict:
         if not self._err:
