@@ -2,8 +2,10 @@
 
 * the instant configs train and their validation metric improves, and their checkpoints load;
 * a run killed with SIGKILL and resumed logs the losses of an uninterrupted run (CPU, deterministic);
-* a 2-process gloo DDP run logs the losses of one process with the doubled batch;
-* validation sharded over ranks gives the metrics of one process (issue 18);
+* a 2-process gloo DDP run logs the losses of one process with the doubled batch (stereo), and ends
+  with its weights and validation metrics (MVS, issue 18);
+* validation sharded over ranks gives the metrics of one process; every trainable MVS parameter gets
+  a gradient (so DDP needs no ``find_unused_parameters``);
 * bad input fails before any step and overwrites nothing.
 """
 
@@ -172,6 +174,42 @@ def test_two_process_gloo_ddp_matches_one_process_with_the_doubled_batch(synth_r
     assert a[3] != a[1]  # the steps did change the weights
 
 
+def test_two_process_gloo_ddp_trains_the_mvs_head_like_one_process_with_the_doubled_batch(synth_root, tmp_path):
+    # As the stereo test (every BN frozen: CPU DDP keeps per-process statistics), plus validation at
+    # steps 0 and 3, sharded over the two ranks. The items have different numbers of valid pixels
+    # (the synthetic masks), so this also checks the pooled-mean scaling of the DDP loss.
+    from safetensors.torch import load_file
+
+    common = ["freeze_bn=all", "steps=3", "val_every=3", "ckpt_every=3", "progress=false", "tensorboard=false",
+              "threads=1", "deterministic=true", f"data.root={synth_root}"]
+    single, ddp = tmp_path / "single", tmp_path / "ddp"
+    runs = [
+        [sys.executable, "-m", "mocha_mvs.cli", "train", "--config", MVS, *common, "batch_size=2",
+         f"out_dir={single}"],
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "train_dtu.py",
+         "--config", MVS, *common, "batch_size=1", f"out_dir={ddp}"],
+    ]
+    for cmd in runs:
+        rc = subprocess.run(cmd, cwd=REPO, env=_env(), capture_output=True, text=True, timeout=600)
+        assert rc.returncode == 0, rc.stderr[-3000:]
+    a, b = _losses(single), _losses(ddp)
+    assert sorted(a) == sorted(b) == [1, 2, 3]
+    np.testing.assert_allclose([b[s] for s in (1, 2, 3)], [a[s] for s in (1, 2, 3)], rtol=1e-5)
+    assert a[3] != a[1]  # the steps did change the weights
+    wa = load_file(single / "checkpoints" / "step_00000003" / "model.safetensors")
+    wb = load_file(ddp / "checkpoints" / "step_00000003" / "model.safetensors")
+    assert sorted(wa) == sorted(wb)
+    worst = max(float((wa[k].double() - wb[k].double()).abs().max()) for k in wa if wa[k].is_floating_point())
+    assert worst <= 1e-6, worst
+    va, vb = _vals(single), _vals(ddp)
+    assert [v["step"] for v in va] == [v["step"] for v in vb] == [0, 3]
+    # Step 0: the same initial weights, so the gathered shards must give exactly one process's metrics.
+    assert vb[0]["val"] == va[0]["val"]
+    assert vb[1]["val"]["n_valid"] == va[1]["val"]["n_valid"]
+    np.testing.assert_allclose([vb[1]["val"][k] for k in ("abs_err_mm", "median_err_mm")],
+                               [va[1]["val"][k] for k in ("abs_err_mm", "median_err_mm")], rtol=1e-5)
+
+
 @pytest.mark.parametrize("config", [STEREO, MVS])
 def test_validation_sharded_over_ranks_gives_the_metrics_of_one_process(synth_root, tmp_path, config):
     import contextlib
@@ -195,6 +233,28 @@ def test_validation_sharded_over_ranks_gives_the_metrics_of_one_process(synth_ro
             shards.append(list(zip(mine, items)))
         # Bit for bit: medians and means need every pixel, in the one-process order.
         assert run.task.summarise(in_item_order(shards[::-1])) == one, world
+
+
+def test_every_trainable_mvs_parameter_gets_a_gradient(synth_root, tmp_path):
+    # DDP without find_unused_parameters fails on a trainable parameter that a training forward leaves
+    # without a gradient; each switch that adds or removes modules is tried. (The MobileNetV2 configs,
+    # configs/mvs/igev_mvs.yaml and mocha_mvs.yaml, were checked the same way; they are too slow here.)
+    import torch
+
+    from mocha_mvs.engine.trainer import prepare
+
+    switches = [[], ["model.update=gru"], ["model.remp=true"], ["model.mca=false", "model.camp_volume=false"],
+                ["model.freeze_backbone=true"]]
+    for extra in switches:
+        run = prepare(MVS, [f"data.root={synth_root}", f"out_dir={tmp_path}", *extra])
+        torch.manual_seed(0)
+        model = run.task.build_model().train()
+        items = [run.train_ds[0], run.train_ds[1]]
+        batch = {k: torch.stack([it[k] for it in items]) for k in items[0] if isinstance(items[0][k], torch.Tensor)}
+        loss, _, _ = run.task.loss(model, batch, torch.device("cpu"))
+        loss.backward()
+        trainable = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
+        assert trainable and [n for n, p in trainable if p.grad is None] == [], extra
 
 
 def test_bad_inputs_fail_before_any_step_and_overwrite_nothing(synth_root, tmp_path, capsys):

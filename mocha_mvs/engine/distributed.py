@@ -116,6 +116,10 @@ def wrap_model(model: torch.nn.Module, ctx: DistContext, sync_bn: bool) -> torch
         # mocha_core's conversion records what each layer was, so freeze_bn "bn2d" still finds the 2-D ones.
         model = convert_sync_batchnorm(model)
     ids = [ctx.device.index] if ctx.device.type == "cuda" else None
+    # find_unused_parameters stays off (it walks the autograd graph every step): every trainable
+    # parameter of both heads gets a gradient in a training forward, in every shipped configuration
+    # (tests/test_train_engine.py::test_every_trainable_mvs_parameter_gets_a_gradient; the stereo
+    # head by its DDP test).
     return torch.nn.parallel.DistributedDataParallel(model, device_ids=ids)
 
 

@@ -286,6 +286,18 @@ class _NoMeta(torch.utils.data.Dataset):
         self.ds.set_epoch(epoch)
 
 
+def _pooled_mean_factor(n_valid: float, ctx: DistContext) -> float:
+    """What turns this rank's loss into its share of the loss of the whole (all ranks') batch.
+
+    Every term of both heads' losses is a mean over the batch's valid pixels (upstream's
+    ``loss[valid].mean()``), and DDP averages the ranks' gradients: unscaled, a rank with few valid
+    pixels would weigh each of them more than one process with the doubled batch does. Scaled by
+    ``n_valid / mean n_valid``, the averaged gradient is that of the pooled mean over all ranks' pixels.
+    """
+    mean = float(all_reduce_mean(torch.tensor(float(n_valid), dtype=torch.float64), ctx))
+    return n_valid / mean if mean > 0 else 1.0
+
+
 def train(config_path: str | None, overrides: list[str] | None = None, resume: str | None = None) -> dict:
     """Train (or resume) a run; returns ``{"step", "best", "last_val", "out_dir"}``.
 
@@ -387,6 +399,8 @@ def _train(run: _Run) -> dict:
             freeze_batchnorm(ddp_model, cfg.freeze_bn)
             with autocast():
                 loss, scalars, vis = task.loss(ddp_model, batch, ctx.device)
+            if ctx.distributed:
+                loss = loss * _pooled_mean_factor(scalars["n_valid"], ctx)
             opt.zero_grad(set_to_none=True)
             scaler.scale(loss).backward()
             scaler.unscale_(opt)
