@@ -127,10 +127,18 @@ def test_instant_mvs_trains_improves_and_loads_in_mocha_mvs(synth_root, tmp_path
 
 
 def test_sigkill_and_resume_reproduces_the_uninterrupted_losses(synth_root, tmp_path):
+    # deterministic=true is strict on the CPU (no warn_only): an op without a deterministic kernel
+    # would fail these runs instead of warning while the equality happens to hold.
+    import torch
+
     from mocha_mvs.engine.trainer import train
 
     ref = tmp_path / "ref"
+    switch = torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled()
     train(STEREO, _short(synth_root, ref, steps=5))
+    # The switch is process-wide; the run gives the caller's back.
+    assert (torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled()) \
+        == switch
     ref_losses = _losses(ref)
     assert sorted(ref_losses) == [1, 2, 3, 4, 5]
 

@@ -81,8 +81,10 @@ class TrainConfig:
     (CUDA only; CPU/gloo DDP keeps per-process statistics); ``freeze_bn`` applies to the converted
     layers as to the BatchNorms they replaced. ``dist_timeout_min``: under DDP, how long a rank waits in
     any collective (gradient all-reduce, barrier, the validation gather) before the run fails instead of
-    hanging; it must cover rank 0's checkpoint writes. ``steps`` counts optimizer steps; ``batch_size`` is per
-    process.
+    hanging; it must cover rank 0's checkpoint writes. ``deterministic``: deterministic algorithms,
+    strict on the CPU (an op without a deterministic kernel is an error) and best effort on CUDA (such
+    ops warn: grid sampling's backward has none). ``steps`` counts optimizer steps; ``batch_size`` is
+    per process.
     """
 
     head: Literal["mocha_stereo", "mocha_mvs"] = "mocha_mvs"

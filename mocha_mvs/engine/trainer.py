@@ -307,9 +307,12 @@ def train(config_path: str | None, overrides: list[str] | None = None, resume: s
         resume: a checkpoint folder, or ``"latest"`` for the newest one in ``out_dir``.
     """
     run = prepare(config_path, overrides, resume)
+    # The deterministic-algorithms switch is process-wide: a caller (a test session) gets its own back.
+    previous = torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled()
     try:
         return _train(run)
     finally:
+        torch.use_deterministic_algorithms(previous[0], warn_only=previous[1])
         teardown_distributed(run.ctx)
 
 
@@ -321,7 +324,10 @@ def _train(run: _Run) -> dict:
         if ctx.device.type == "cuda":
             os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
             torch.backends.cudnn.benchmark = False
-        torch.use_deterministic_algorithms(True, warn_only=True)
+        # Strict on the CPU, where every op the heads use has a deterministic kernel, so an exact repeat
+        # (a resumed run's losses) cannot rest on a warning nobody reads. CUDA has none for some
+        # backward passes (grid sampling): there such ops warn and the run is best effort.
+        torch.use_deterministic_algorithms(True, warn_only=ctx.device.type == "cuda")
     torch.manual_seed(cfg.seed)  # identical initial weights on every rank
     model = task.build_model()
     if run.init_state is not None:
