@@ -27,6 +27,7 @@ from mocha_mvs.mvs import MochaMVS
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 REF = SHARED / "reference" / "igev_mvs"
+pytestmark = pytest.mark.usefixtures("no_tf32")
 
 
 def _recipe():

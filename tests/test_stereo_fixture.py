@@ -21,6 +21,7 @@ from mocha_mvs.stereo import MochaStereo
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 REF = SHARED / "reference" / "mocha_stereo"
+pytestmark = pytest.mark.usefixtures("no_tf32")
 
 # README "Suggested end-to-end absolute tolerances" (about 10x the measured thread/oneDNN/fp64 spread).
 TOLERANCES = {
@@ -41,7 +42,7 @@ def _recipe():
 
 
 @pytest.fixture(scope="module", params=["v1_1", "v1_0"])
-def run(request):
+def run(request, no_tf32):
     variant = request.param
     rw = _recipe()
     official = rw.make_state_dict(rw.read_keys(str(REF / f"keys_{variant}.tsv")), seed=0, gain=1.0)
