@@ -377,15 +377,12 @@ def _train(run: _Run) -> dict:
         model.eval()
         t0 = time.time()
         metrics = finite_or_none(validate_model(run, model, autocast))
-        # Every rank holds the same metrics, so `best` agrees on all of them; only rank 0 writes.
-        value = metrics.get(task.primary_metric)
-        improved = value is not None and (best is None or value < best["value"])
-        if improved:
-            best = {"metric": task.primary_metric, "value": value, "step": step}
         if ctx.is_main:
             logger.record({"step": step, "val": metrics, "val_s": round(time.time() - t0, 3)})
             logger.scalars("val", metrics, step)
-            if improved:
+            value = metrics.get(task.primary_metric)
+            if value is not None and (best is None or value < best["value"]):
+                best = {"metric": task.primary_metric, "value": value, "step": step}
                 ck.update_best(cfg.out_dir, model, state_dict(metrics))
         barrier(ctx)
         return metrics
