@@ -207,8 +207,10 @@ def test_two_process_gloo_ddp_trains_the_mvs_head_like_one_process_with_the_doub
     wa = load_file(single / "checkpoints" / "step_00000003" / "model.safetensors")
     wb = load_file(ddp / "checkpoints" / "step_00000003" / "model.safetensors")
     assert sorted(wa) == sorted(wb)
+    # AdamW moves a weight by about lr = 1e-3 a step whatever its gradient's size, so the rounding of
+    # gradients summed in another order shows at ~1e-6 (measured 1.5e-6); 1e-5 is 1 % of one step's move.
     worst = max(float((wa[k].double() - wb[k].double()).abs().max()) for k in wa if wa[k].is_floating_point())
-    assert worst <= 1e-6, worst
+    assert worst <= 1e-5, worst
     va, vb = _vals(single), _vals(ddp)
     assert [v["step"] for v in va] == [v["step"] for v in vb] == [0, 3]
     # Step 0: the same initial weights, so the gathered shards must give exactly one process's metrics.
