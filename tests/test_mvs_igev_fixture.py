@@ -22,6 +22,7 @@ from mocha_mvs.errors import MochaFormatError
 from mocha_mvs.testing import fixtures as ref
 
 REF = Path(__file__).resolve().parents[1].parent / "shared" / "reference"
+pytestmark = pytest.mark.usefixtures("no_tf32")
 
 
 @pytest.fixture(scope="module")

@@ -23,10 +23,11 @@ from mocha_mvs.testing.fixtures import (
 )
 
 REF = Path(__file__).resolve().parents[1].parent / "shared" / "reference"
+pytestmark = pytest.mark.usefixtures("no_tf32")
 
 
 @pytest.fixture(scope="module", params=["v1_1", "v1_0"])
-def run(request):
+def run(request, no_tf32):
     variant = request.param
     config, model = stereo_model(REF, variant)
     fx = stereo_fixture(REF, variant)

@@ -78,8 +78,13 @@ class TrainConfig:
     variance 1 whatever the activations are, so every BatchNorm2d would be a fixed affine map and the
     2-D networks would train without normalisation (measured: the tiny MVS head then learns matching
     about half as fast, docs/TRAINING.md). ``sync_bn``: SyncBatchNorm under multi-GPU DDP
-    (CUDA only; CPU/gloo DDP keeps per-process statistics). ``steps`` counts optimizer steps;
-    ``batch_size`` is per process.
+    (CUDA only; CPU/gloo DDP keeps per-process statistics); ``freeze_bn`` applies to the converted
+    layers as to the BatchNorms they replaced. ``dist_timeout_min``: under DDP, how long a rank waits in
+    any collective (gradient all-reduce, barrier, the validation gather) before the run fails instead of
+    hanging; it must cover rank 0's checkpoint writes. ``deterministic``: deterministic algorithms,
+    strict on the CPU (an op without a deterministic kernel is an error) and best effort on CUDA (such
+    ops warn: grid sampling's backward has none). ``steps`` counts optimizer steps; ``batch_size`` is
+    per process.
     """
 
     head: Literal["mocha_stereo", "mocha_mvs"] = "mocha_mvs"
@@ -100,6 +105,7 @@ class TrainConfig:
     seed: int = 0
     deterministic: bool = False
     device: str = "auto"
+    dist_timeout_min: float = 30.0
     threads: int = 0
     out_dir: str = "runs/train"
     ckpt_every: int = 1000

@@ -26,6 +26,7 @@ import time
 
 import torch
 
+from mocha_core.batchnorm import freeze_batchnorm
 from mocha_mvs.config import apply_overrides, config_from_dict, config_to_dict, load_config
 from mocha_mvs.engine import checkpoint as ck
 from mocha_mvs.engine.config import TrainConfig, resolve_model_config_path
@@ -34,6 +35,8 @@ from mocha_mvs.engine.distributed import (
     ResumableDistributedSampler,
     all_reduce_mean,
     barrier,
+    broadcast_from_main,
+    gather_to_main,
     setup_distributed,
     teardown_distributed,
     wrap_model,
@@ -41,12 +44,12 @@ from mocha_mvs.engine.distributed import (
 from mocha_mvs.engine.tasks import finite_or_none, make_task
 from mocha_mvs.errors import MochaFormatError, MochaInputError
 
-__all__ = ["train", "prepare", "freeze_batchnorm", "resolve_freeze_bn"]
+__all__ = ["train", "prepare", "freeze_batchnorm", "resolve_freeze_bn", "validate_model", "in_item_order"]
 
 # Keys a resumed run may change; everything else must match the checkpoint (architecture, data, optimiser).
 RESUMABLE_OVERRIDES = ("steps", "out_dir", "ckpt_every", "keep_last", "val_every", "log_every", "image_every",
-                       "tensorboard", "progress", "threads", "device", "data.num_workers", "data.root",
-                       "data.val_root", "data.val_max_items")
+                       "tensorboard", "progress", "threads", "device", "dist_timeout_min", "data.num_workers",
+                       "data.root", "data.val_root", "data.val_max_items")
 
 
 def resolve_freeze_bn(cfg: TrainConfig) -> str:
@@ -54,18 +57,6 @@ def resolve_freeze_bn(cfg: TrainConfig) -> str:
     if cfg.freeze_bn != "auto":
         return cfg.freeze_bn
     return "bn2d" if cfg.init_checkpoint else "none"
-
-
-def freeze_batchnorm(model: torch.nn.Module, mode: str) -> None:
-    """Put BatchNorm layers in eval mode after ``model.train()``: ``bn2d`` (upstream ``freeze_bn``), ``all``."""
-    if mode == "none":
-        return
-    if mode not in ("bn2d", "all"):
-        raise ValueError(f"freeze_bn {mode!r}: resolve 'auto' with resolve_freeze_bn first")
-    kinds = (torch.nn.BatchNorm2d,) if mode == "bn2d" else (torch.nn.modules.batchnorm._BatchNorm,)
-    for m in model.modules():
-        if isinstance(m, kinds):
-            m.eval()
 
 
 class _Run:
@@ -127,7 +118,9 @@ def prepare(config_path: str | None, overrides: list[str] | None = None, resume:
         model_cfg_path = resolve_model_config_path(cfg.model_config, config_path)
     if cfg.steps < 1 or cfg.batch_size < 1:
         raise MochaInputError(f"steps and batch_size must be >= 1, got {cfg.steps} and {cfg.batch_size}")
-    ctx = ctx or setup_distributed(cfg.device)
+    if not cfg.dist_timeout_min > 0:
+        raise MochaInputError(f"dist_timeout_min must be > 0 minutes, got {cfg.dist_timeout_min}")
+    ctx = ctx or setup_distributed(cfg.device, timeout_min=cfg.dist_timeout_min)
     task = make_task(cfg, model_cfg_path)
     # The resolved config carries the full head config, so a checkpoint never depends on other files.
     cfg = config_from_dict(TrainConfig, {**config_to_dict(cfg), "model": task.resolved_model_dict(),
@@ -244,11 +237,33 @@ def _loader(ds, sampler, batch_size: int, num_workers: int, seed: int, drop_last
                                        persistent_workers=False)
 
 
-def _val_loader(run: _Run):
-    ds = run.val_ds
-    if run.cfg.data.val_max_items:
-        ds = torch.utils.data.Subset(ds, list(range(min(len(ds), run.cfg.data.val_max_items))))
-    return torch.utils.data.DataLoader(ds, batch_size=1, shuffle=False, num_workers=min(2, run.cfg.data.num_workers))
+def _val_loader(run: _Run, indices: list[int]):
+    return torch.utils.data.DataLoader(torch.utils.data.Subset(run.val_ds, indices), batch_size=1, shuffle=False,
+                                       num_workers=min(2, run.cfg.data.num_workers))
+
+
+def validate_model(run: _Run, model: torch.nn.Module, autocast) -> dict:
+    """The validation metrics of ``model`` (in eval mode) on every rank.
+
+    Under DDP rank r validates items r, r + world, ...; rank 0 puts the ranks' per-item records back in
+    item order and summarises them, so the metrics are those of one process validating every item
+    (medians included), and broadcasts them. One process validates as :meth:`Task.validate` does.
+    """
+    ctx, task = run.ctx, run.task
+    n = len(run.val_ds)
+    indices = list(range(min(n, run.cfg.data.val_max_items) if run.cfg.data.val_max_items else n))
+    if not ctx.distributed:
+        return task.validate(model, _val_loader(run, indices), ctx.device, autocast)
+    mine = indices[ctx.rank::ctx.world_size]
+    items = task.validation_items(model, _val_loader(run, mine), ctx.device, autocast)
+    shards = gather_to_main(list(zip(mine, items)), ctx)
+    metrics = task.summarise(in_item_order(shards)) if ctx.is_main else None
+    return broadcast_from_main(metrics, ctx)
+
+
+def in_item_order(shards: list[list[tuple[int, object]]]) -> list:
+    """The records of the ranks' ``(item index, record)`` shards, in item order."""
+    return [record for _, record in sorted((pair for shard in shards for pair in shard), key=lambda pair: pair[0])]
 
 
 def _collate_safe(item: dict) -> dict:
@@ -271,6 +286,18 @@ class _NoMeta(torch.utils.data.Dataset):
         self.ds.set_epoch(epoch)
 
 
+def _pooled_mean_factor(n_valid: float, ctx: DistContext) -> float:
+    """What turns this rank's loss into its share of the loss of the whole (all ranks') batch.
+
+    Every term of both heads' losses is a mean over the batch's valid pixels (upstream's
+    ``loss[valid].mean()``), and DDP averages the ranks' gradients: unscaled, a rank with few valid
+    pixels would weigh each of them more than one process with the doubled batch does. Scaled by
+    ``n_valid / mean n_valid``, the averaged gradient is that of the pooled mean over all ranks' pixels.
+    """
+    mean = float(all_reduce_mean(torch.tensor(float(n_valid), dtype=torch.float64), ctx))
+    return n_valid / mean if mean > 0 else 1.0
+
+
 def train(config_path: str | None, overrides: list[str] | None = None, resume: str | None = None) -> dict:
     """Train (or resume) a run; returns ``{"step", "best", "last_val", "out_dir"}``.
 
@@ -280,9 +307,12 @@ def train(config_path: str | None, overrides: list[str] | None = None, resume: s
         resume: a checkpoint folder, or ``"latest"`` for the newest one in ``out_dir``.
     """
     run = prepare(config_path, overrides, resume)
+    # The deterministic-algorithms switch is process-wide: a caller (a test session) gets its own back.
+    previous = torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled()
     try:
         return _train(run)
     finally:
+        torch.use_deterministic_algorithms(previous[0], warn_only=previous[1])
         teardown_distributed(run.ctx)
 
 
@@ -294,7 +324,10 @@ def _train(run: _Run) -> dict:
         if ctx.device.type == "cuda":
             os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
             torch.backends.cudnn.benchmark = False
-        torch.use_deterministic_algorithms(True, warn_only=True)
+        # Strict on the CPU, where every op the heads use has a deterministic kernel, so an exact repeat
+        # (a resumed run's losses) cannot rest on a warning nobody reads. CUDA has none for some
+        # backward passes (grid sampling): there such ops warn and the run is best effort.
+        torch.use_deterministic_algorithms(True, warn_only=ctx.device.type == "cuda")
     torch.manual_seed(cfg.seed)  # identical initial weights on every rank
     model = task.build_model()
     if run.init_state is not None:
@@ -339,13 +372,12 @@ def _train(run: _Run) -> dict:
                 "scaler": scaler.state_dict() if scaler.is_enabled() else {}, "rng": ck.rng_state(),
                 "best": best, "last_val": last_val, "config": config_to_dict(cfg)}
 
-    def validate() -> dict | None:
+    def validate() -> dict:
         nonlocal best
-        metrics = None
+        model.eval()
+        t0 = time.time()
+        metrics = finite_or_none(validate_model(run, model, autocast))
         if ctx.is_main:
-            model.eval()
-            t0 = time.time()
-            metrics = finite_or_none(task.validate(model, _val_loader(run), ctx.device, autocast))
             logger.record({"step": step, "val": metrics, "val_s": round(time.time() - t0, 3)})
             logger.scalars("val", metrics, step)
             value = metrics.get(task.primary_metric)
@@ -370,6 +402,8 @@ def _train(run: _Run) -> dict:
             freeze_batchnorm(ddp_model, cfg.freeze_bn)
             with autocast():
                 loss, scalars, vis = task.loss(ddp_model, batch, ctx.device)
+            if ctx.distributed:
+                loss = loss * _pooled_mean_factor(scalars["n_valid"], ctx)
             opt.zero_grad(set_to_none=True)
             scaler.scale(loss).backward()
             scaler.unscale_(opt)
