@@ -41,12 +41,15 @@ exception, when it raised) and its figures:
   reported, not judged.
 
 The report ``DIR/device_check.json`` (written atomically) also holds the machine (torch, CUDA,
-cuDNN, the device, TF32 defaults) and the wall time of the whole run; its ``ok`` is false, and the
-exit status 1, when any section's ``ok`` is false. Bad arguments exit 2 with one line.
+cuDNN, the device, TF32 defaults) and the wall and CPU time of each section and of the whole run.
+Its ``ok`` is false, and the exit status 1, when any section's ``ok`` is false. Bad arguments exit 2
+with one line.
 
-``--tiny`` shrinks every size so that the CPU run takes well under a minute (CI runs
-``--device cpu --tiny`` in ``tests/test_device_check.py``): the tiny CPU configurations instead of the
-official ones, 64x96 to 128x64 inputs, 2 to 4 iterations, one timed run. Its fixture sections
+``--tiny`` shrinks every size so that the CPU run takes about a minute (CI runs ``--device cpu --tiny``
+in ``tests/test_device_check.py``): the tiny CPU configurations instead of the official ones, 64x32
+to 128x64 inputs, 1 to 4 iterations, one timed run without warm-up, the warps at 1/4 of full size
+and a 5-view fusion at 160x112 (the probe's networks keep their 96x64, where its bounds were
+measured). Its fixture sections
 compare a tiny seeded model on the device with its own float32 CPU run instead of the recorded
 fixtures (which ``tests/test_stereo_fixture.py`` and ``tests/test_mvs_igev_fixture.py`` check on the
 CPU), so the same device, TF32 and comparison code runs.
@@ -98,8 +101,8 @@ CONES = "data/middlebury_v2_4pairs/cones"
 SYNTH = {"num_scans": 2, "size": (64, 32), "num_views": 8, "seed": 0, "lights": [3]}
 
 # (size W x H, views, iterations) of the timed forwards, full and --tiny.
-MVS_TIMING = {False: ("1600x1152", 5, 32, ("igev_mvs", "mocha_mvs")), True: ("96x64", 3, 2, ("tiny_cpu",))}
-STEREO_TIMING = {False: ("1248x384", (16, 32), "official_v1_1"), True: ("128x64", (2, 4), "tiny_cpu")}
+MVS_TIMING = {False: ("1600x1152", 5, 32, ("igev_mvs", "mocha_mvs")), True: ("64x32", 3, 2, ("tiny_cpu",))}
+STEREO_TIMING = {False: ("1248x384", (16, 32), "official_v1_1"), True: ("64x32", (1, 2), "tiny_cpu")}
 TRAIN_LOSS_RTOL = 1e-5  # tests/test_train_engine.py's resume comparison
 
 
@@ -402,7 +405,7 @@ def _precisions(ctx: Context) -> tuple[str, ...]:
 
 def _timed(forward, ctx: Context) -> dict:
     """Median wall time of ``forward()`` after warm-up (synchronised), and the peak allocated memory."""
-    warmup, repeats = (1, 1) if ctx.tiny else (1, 3)
+    warmup, repeats = (0, 1) if ctx.tiny else (1, 3)  # --tiny only exercises the path; nothing is measured
     with torch.inference_mode():
         for _ in range(warmup):
             forward()
@@ -542,17 +545,18 @@ def run_sections(ctx: Context, names: list[str]) -> dict:
              "train_resume_stereo": lambda c: train_resume(c, "stereo")}
     results = {}
     for name in names:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         try:
             res = table[name](ctx)
         except Exception as e:  # noqa: BLE001 - one failing section must not hide the others' results
             res = {"ok": False, "error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc(limit=8)}
-        res["seconds"] = round(time.perf_counter() - t0, 3)
+        # CPU seconds (all threads) beside the wall time: what a loaded machine distorts least.
+        res["seconds"], res["cpu_seconds"] = round(time.perf_counter() - t0, 3), round(time.process_time() - c0, 3)
         _release(ctx)
         results[name] = res
         status = {True: "ok", False: "FAILED", None: "n/a"}[res["ok"]]
-        print(f"{name:20s} {status:6s} {res['seconds']:8.1f} s" + (f"  {res['error']}" if "error" in res else ""),
-              flush=True)
+        print(f"{name:20s} {status:6s} {res['seconds']:8.1f} s wall {res['cpu_seconds']:8.1f} s CPU"
+              + (f"  {res['error']}" if "error" in res else ""), flush=True)
     return results
 
 
@@ -633,7 +637,7 @@ def _main(a: argparse.Namespace) -> int:
     info["peak_rss_gib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     ok = all(s["ok"] is not False for s in sections.values())
     report = {"format": FORMAT, "ok": ok, "tiny": a.tiny, "seconds": round(time.perf_counter() - start, 3),
-              "machine": info, "sections": sections}
+              "cpu_seconds": round(time.process_time(), 3), "machine": info, "sections": sections}
     from mocha_mvs.io.atomic import atomic_open
 
     with atomic_open(a.out / REPORT, "w") as f:

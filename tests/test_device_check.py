@@ -56,7 +56,7 @@ def test_every_section_passes_and_is_timed(dc, run):
     assert list(report["sections"]) == list(dc.SECTIONS)
     for name, section in report["sections"].items():
         assert section["ok"] is True, (name, section.get("error"), section.get("traceback"))
-        assert section["seconds"] > 0 and "error" not in section, name
+        assert section["seconds"] > 0 and section["cpu_seconds"] > 0 and "error" not in section, name
         assert name in stdout  # each section prints its wall time as it ends
     assert report["machine"]["torch"] == torch.__version__ and report["machine"]["device"] == "cpu"
     assert report["machine"]["peak_rss_gib"] > 0
@@ -98,8 +98,8 @@ def test_fusion_on_the_device_is_the_cpu_fusion(run):
 def test_timings_have_every_precision(run):
     sections = run[0]["sections"]
     mvs, stereo = sections["timing_mvs"], sections["timing_stereo"]
-    assert (mvs["size"], mvs["views"], mvs["iters"]) == ("96x64", 3, 2)
-    assert list(mvs["configs"]) == ["tiny_cpu"] and list(stereo["iters"]) == ["2", "4"]
+    assert (mvs["size"], mvs["views"], mvs["iters"]) == ("64x32", 3, 2)
+    assert list(mvs["configs"]) == ["tiny_cpu"] and list(stereo["iters"]) == ["1", "2"]
     for timings in [*mvs["configs"].values(), *stereo["iters"].values()]:
         assert list(timings) == ["fp32", "bf16"]  # no TF32 on the CPU
         for t in timings.values():
