@@ -79,10 +79,14 @@ def _panel(img: np.ndarray, name: str, points: list[tuple[float, float]]) -> Non
     y0, y1 = ys.min(), max(ys.max(), ys.min() + 1e-9)
     px = x_lo + (xs - x0) / (x1 - x0) * (x_hi - x_lo)
     py = y_hi - (ys - y0) / (y1 - y0) * (y_hi - y_lo)
-    cv2.polylines(img, [np.stack([px, py], 1).round().astype(np.int32)], False, (200, 80, 0), 1, cv2.LINE_AA)
-    for value, y in ((y1, y_lo + 10), (y0, y_hi)):
+    xy = np.stack([px, py], 1).round().astype(np.int32)
+    cv2.polylines(img, [xy], False, (200, 80, 0), 1, cv2.LINE_AA)
+    if len(xy) <= 50:  # validations are few: mark each (a single one draws no line)
+        for x, y in xy:
+            cv2.circle(img, (int(x), int(y)), 3, (200, 80, 0), -1, cv2.LINE_AA)
+    for value, y in ((ys.max(), y_lo + 10), (ys.min(), y_hi)):
         cv2.putText(img, f"{value:.3g}", (4, y), font, 0.4, black, 1, cv2.LINE_AA)
-    for value, x in ((x0, x_lo), (x1, x_hi - 40)):
+    for value, x in ((xs.min(), x_lo), (xs.max(), x_hi - 40)):
         cv2.putText(img, f"{value:.0f}", (x, h - 10), font, 0.4, black, 1, cv2.LINE_AA)
 
 

@@ -47,8 +47,9 @@ if [ "$SMOKE" = 1 ]; then
   DEVICE_CARRY="$OUT/carry" ZOO_SIZE=64x32 ZOO_MVS_SCANS=2 ZOO_MVS_VIEWS=3 ZOO_STEREO_SCANS=2 ZOO_STEREO_VIEWS=2 \
     tools/prepare_device_carry.sh zoo
   ARCHIVE="$OUT/carry/zoo/scans.tar.xz"
-  # 64x32 frames: crops that fit them, 2 steps of batch 1, validation and a checkpoint at step 2.
-  RUN=(device=cpu precision=mixed steps=2 batch_size=1 data.num_workers=0 threads=1 val_every=2 ckpt_every=2
+  # 64x32 frames: crops that fit them, 2 steps of batch 2 (BatchNorm needs 2 values at the 1/32 level of
+  # a 32x32 crop), validation and a checkpoint at step 2.
+  RUN=(device=cpu precision=mixed steps=2 batch_size=2 data.num_workers=0 threads=1 val_every=2 ckpt_every=2
        data.val_max_items=1)
   MVS_RUN=("data.crop=[32,64]")
   STEREO_RUN=("data.augment.crop=[32,32]" "data.augment.eraser_size=[8,16]")
