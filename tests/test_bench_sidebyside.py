@@ -3,25 +3,16 @@
 from __future__ import annotations
 
 import doctest
-import importlib.util
-import sys
 from pathlib import Path
 
 import pytest
 
-BENCH = Path(__file__).resolve().parents[1] / "bench" / "sidebyside.py"
+SCRIPT = Path(__file__).resolve().parents[1] / "bench" / "sidebyside.py"
 
 
 @pytest.fixture(scope="module")
-def sbs():
-    spec = importlib.util.spec_from_file_location("sidebyside", BENCH)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # dataclasses look their module up there
-    try:
-        spec.loader.exec_module(mod)
-        yield mod
-    finally:
-        sys.modules.pop(spec.name, None)
+def sbs(script):
+    return script
 
 
 def _cpuinfo(vendor: str, family: int, model: int, flags: str, mhz: float, cores: list[tuple[int, int]]) -> str:

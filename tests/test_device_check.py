@@ -4,7 +4,6 @@ unimportable (the GPU machine has neither), and bad arguments fail with one line
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import subprocess
@@ -21,15 +20,8 @@ SCRIPT = REPO / "bench" / "device_check.py"
 
 
 @pytest.fixture(scope="module")
-def dc():
-    spec = importlib.util.spec_from_file_location("device_check", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # dataclasses look their module up there
-    try:
-        spec.loader.exec_module(mod)
-        yield mod
-    finally:
-        sys.modules.pop(spec.name, None)
+def dc(script):
+    return script
 
 
 @pytest.fixture(scope="module")
