@@ -4,17 +4,17 @@
 # no plyfile, open3d or trimesh, and reaches no package registry; the device tool's `carry` takes one
 # of these folders along with the repository (~15 MB), under the 64 MiB a call may send:
 #
-#   tools/prepare_device_carry.sh [check]  .device_carry/check (~31 MB): what bench/device_check.py reads
+#   tools/prepare_device_carry.sh [check]  .device_carry/check (29 MiB): what bench/device_check.py reads
 #                                          (the V1.1 and IGEV-MVS fixtures, DTU scan 24's cameras and 3
 #                                          quarter images, the cones pair, tiny mocha-synth scans) and a
 #                                          plyfile wheel (pure Python; the library imports it)
-#   tools/prepare_device_carry.sh zoo      .device_carry/zoo (~40 MB): the scans tools/train_zoo_gpu.sh
+#   tools/prepare_device_carry.sh zoo      .device_carry/zoo (37 MiB): the scans tools/train_zoo_gpu.sh
 #                                          trains on, rendered here with `mocha synth` (it needs open3d)
 #
 # Run from a checkout with the project's dependencies (pip install -e .), ../shared beside it and network
 # access for the one wheel. The zoo scans: the seeds of tools/train_zoo.sh at 320x256, the size of the
-# CPU recipe's crops, so that 4x as many views fit (ZOO_* below; the defaults are estimated at ~40 MB,
-# and the script refuses a folder that would not fit). The commands that use the folders:
+# CPU recipe's crops, so that 4x as many views fit (ZOO_* below; the script refuses a folder that would
+# not fit). The commands that use the folders:
 # docs/BENCHMARKS.md ("Device check") and tools/train_zoo_gpu.sh.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -25,9 +25,9 @@ LIMIT_MIB=60   # a folder and the tracked files together, below the tool's 64 Mi
 
 # Size and scan counts of the zoo data (tools/train_zoo.sh renders 100 scans at 640x512).
 ZOO_SIZE=${ZOO_SIZE:-320x256}
-ZOO_MVS_SCANS=${ZOO_MVS_SCANS:-5}
+ZOO_MVS_SCANS=${ZOO_MVS_SCANS:-7}
 ZOO_MVS_VIEWS=${ZOO_MVS_VIEWS:-6}
-ZOO_STEREO_SCANS=${ZOO_STEREO_SCANS:-6}
+ZOO_STEREO_SCANS=${ZOO_STEREO_SCANS:-9}
 ZOO_STEREO_VIEWS=${ZOO_STEREO_VIEWS:-7}
 
 fits() {  # fits DIR: fail unless DIR and the tracked files together stay under LIMIT_MIB

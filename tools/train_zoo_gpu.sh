@@ -15,8 +15,8 @@
 #   tools/train_zoo_gpu.sh runs/zoo_gpu && cp runs/zoo_gpu/*.safetensors runs/zoo_gpu/*.png runs/zoo_gpu/*.jsonl $OUT/
 #
 # Scaled for the GPU: batch 8 instead of 2 (lr 1e-3 instead of 8e-4), float16 autocast with the
-# GradScaler (precision=mixed), 8 loader workers, 1500 steps a head; full 320x256 frames of 5 MVS
-# scans (6 views x 3 lights) and 6 stereo scans (7 pairs), the last scan of each validating, instead
+# GradScaler (precision=mixed), 8 loader workers, 1500 steps a head; full 320x256 frames of 7 MVS
+# scans (6 views x 3 lights) and 9 stereo scans (7 pairs), the last scan of each validating, instead
 # of 256x320 crops of 100 scans at 640x512: what fits one call's 64 MiB. Not run on a GPU yet, so the
 # step count is an estimate (~60-100 ms a step expected for these 1.4-1.8 M-parameter heads); each
 # training is stopped after STEP_LIMIT_S seconds whatever it reached, and the best checkpoint so far
