@@ -161,21 +161,27 @@ def test_sigkill_and_resume_reproduces_the_uninterrupted_losses(synth_root, tmp_
     np.testing.assert_allclose([got[s] for s in range(1, 6)], [ref_losses[s] for s in range(1, 6)], rtol=1e-5)
 
 
+def _one_and_two_processes(config, common: list[str], tmp_path):
+    """Train ``config`` once in one process of batch 2 and once in two gloo processes of batch 1."""
+    single, ddp = tmp_path / "single", tmp_path / "ddp"
+    runs = [
+        [sys.executable, "-m", "mocha_mvs.cli", "train", "--config", config, *common, "batch_size=2",
+         f"out_dir={single}"],
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "train_dtu.py",
+         "--config", config, *common, "batch_size=1", f"out_dir={ddp}"],
+    ]
+    for cmd in runs:
+        rc = subprocess.run(cmd, cwd=REPO, env=_env(), capture_output=True, text=True, timeout=600)
+        assert rc.returncode == 0, rc.stderr[-3000:]
+    return single, ddp
+
+
 def test_two_process_gloo_ddp_matches_one_process_with_the_doubled_batch(synth_root, tmp_path):
     # BatchNorm statistics are per process under CPU DDP (SyncBatchNorm is CUDA-only), so both runs freeze
     # every BN to compare the rest of the machinery: sharding, gradient averaging, rank-0 logging.
     common = ["freeze_bn=all", "steps=3", "val_every=0", "ckpt_every=3", "data.augment.crop=[32,32]",
               "progress=false", "tensorboard=false", "threads=1", "deterministic=true", f"data.root={synth_root}"]
-    single, ddp = tmp_path / "single", tmp_path / "ddp"
-    runs = [
-        [sys.executable, "-m", "mocha_mvs.cli", "train", "--config", STEREO, *common, "batch_size=2",
-         f"out_dir={single}"],
-        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "train_dtu.py",
-         "--config", STEREO, *common, "batch_size=1", f"out_dir={ddp}"],
-    ]
-    for cmd in runs:
-        rc = subprocess.run(cmd, cwd=REPO, env=_env(), capture_output=True, text=True, timeout=600)
-        assert rc.returncode == 0, rc.stderr[-3000:]
+    single, ddp = _one_and_two_processes(STEREO, common, tmp_path)
     a, b = _losses(single), _losses(ddp)
     assert sorted(a) == sorted(b) == [1, 2, 3]
     np.testing.assert_allclose([b[s] for s in (1, 2, 3)], [a[s] for s in (1, 2, 3)], rtol=2e-4)
@@ -190,16 +196,7 @@ def test_two_process_gloo_ddp_trains_the_mvs_head_like_one_process_with_the_doub
 
     common = ["freeze_bn=all", "steps=3", "val_every=3", "ckpt_every=3", "progress=false", "tensorboard=false",
               "threads=1", "deterministic=true", f"data.root={synth_root}"]
-    single, ddp = tmp_path / "single", tmp_path / "ddp"
-    runs = [
-        [sys.executable, "-m", "mocha_mvs.cli", "train", "--config", MVS, *common, "batch_size=2",
-         f"out_dir={single}"],
-        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "train_dtu.py",
-         "--config", MVS, *common, "batch_size=1", f"out_dir={ddp}"],
-    ]
-    for cmd in runs:
-        rc = subprocess.run(cmd, cwd=REPO, env=_env(), capture_output=True, text=True, timeout=600)
-        assert rc.returncode == 0, rc.stderr[-3000:]
+    single, ddp = _one_and_two_processes(MVS, common, tmp_path)
     a, b = _losses(single), _losses(ddp)
     assert sorted(a) == sorted(b) == [1, 2, 3]
     np.testing.assert_allclose([b[s] for s in (1, 2, 3)], [a[s] for s in (1, 2, 3)], rtol=1e-5)
