@@ -28,6 +28,7 @@ import torch
 
 from mocha_core.batchnorm import freeze_batchnorm
 from mocha_mvs.config import apply_overrides, config_from_dict, config_to_dict, load_config
+from mocha_mvs.device import autocast_context
 from mocha_mvs.engine import checkpoint as ck
 from mocha_mvs.engine.config import TrainConfig, resolve_model_config_path
 from mocha_mvs.engine.distributed import (
@@ -156,9 +157,8 @@ def prepare(config_path: str | None, overrides: list[str] | None = None, resume:
 def _autocast_factory(cfg: TrainConfig, device: torch.device):
     if cfg.precision == "fp32":
         return contextlib.nullcontext
-    if device.type == "cuda":
-        return lambda: torch.autocast("cuda", dtype=torch.float16)
-    return lambda: torch.autocast("cpu", dtype=torch.bfloat16)
+    precision = "fp16" if device.type == "cuda" else "bf16"  # ``mixed``: see TrainConfig
+    return lambda: autocast_context(precision, device)
 
 
 class _Logger:
