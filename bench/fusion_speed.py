@@ -175,16 +175,17 @@ def gather_seconds_per_check(root: Path, threads: int) -> float | None:
         height, width = depth.shape[1] - 2, depth.shape[2] - 2
         flat = depth.reshape(depth.shape[0], -1)
         total = np.zeros(threads)
+        xs = np.arange(width).astype(np.float64)
         for t in numba.prange(threads):
-            u, v, ds = np.empty(width), np.empty(width), np.zeros(width)
+            u, v, taps = np.empty(width), np.empty(width), np.zeros((4, width), dtype=np.float32)
             corner, ok = np.empty(width, dtype=np.int32), np.empty(width, dtype=np.bool_)
             for s in range(slots.shape[0]):
                 for y in range(t * height // threads, (t + 1) * height // threads):
                     row = depth[ref_slot, y + 1, 1:width + 1]
-                    kernels._project_row(row, y, fwd, s, width, height, width + 2, u, v, corner, ok)
+                    kernels._project_row(row, y, xs, fwd, s, width, height, width + 2, u, v, corner, ok)
                     if sample:
-                        kernels._sample_row(flat[slots[s]], width + 2, u, v, corner, ok, ds, width)
-                    total[t] += ds[0] + u[0]
+                        kernels._gather_row(flat[slots[s]], width + 2, corner, width, taps)
+                    total[t] += taps[0, 0] + u[0]
         return total.sum()
 
     numba.set_num_threads(threads)

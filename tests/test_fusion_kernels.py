@@ -41,14 +41,15 @@ def _row_round_trip(depth_ref, depth_src, fwd, back):
     padded = np.zeros((h + 2, w + 2), dtype=np.float32)
     padded[1:-1, 1:-1] = depth_src
     out = [np.empty((h, w), dtype=bool), np.empty((h, w)), np.empty((h, w)), np.empty((h, w))]
-    u, v, ds = np.empty(w), np.empty(w), np.empty(w)
+    u, v, xs = np.empty(w), np.empty(w), np.arange(w, dtype=np.float64)
     corner, sampled = np.empty(w, dtype=np.int32), np.empty(w, dtype=bool)
+    taps = np.empty((4, w), dtype=np.float32)
     for y in range(h):
         row = depth_ref[y].astype(np.float32)
-        kernels._project_row(row, y, fwd, 0, w, h, w + 2, u, v, corner, sampled)
-        kernels._sample_row(padded.reshape(-1), w + 2, u, v, corner, sampled, ds, w)
+        kernels._project_row(row, y, xs, fwd, 0, w, h, w + 2, u, v, corner, sampled)
+        kernels._gather_row(padded.reshape(-1), w + 2, corner, w, taps)
         dist, rel, z2, ok = out[1][y], out[2][y], out[3][y], out[0][y]
-        kernels._errors_row(row, y, back, 0, u, v, ds, w, dist, rel, z2, ok)
+        kernels._errors_row(row, y, xs, back, 0, u, v, sampled, taps, w, dist, rel, z2, ok)
     return out
 
 
@@ -93,10 +94,53 @@ def test_bilinear_samples_equal_the_reference_at_borders_and_outside():
     u, v = points[:, 0].copy(), points[:, 1].copy()
     n = len(u)
     corner = ((np.floor(v) + 1) * (w + 2) + np.floor(u) + 1).astype(np.int32)
-    ds = np.empty(n)
-    kernels._sample_row(padded.reshape(-1), w + 2, u, v, corner, np.ones(n, dtype=bool), ds, n)
+    taps = np.empty((4, n), dtype=np.float32)
+    kernels._gather_row(padded.reshape(-1), w + 2, corner, n, taps)
+    ds = [kernels._bilinear(a, b, *t) for a, b, t in zip(u, v, taps.T)]
     expect = [reference.bilinear_zero(image.astype(np.float64), a, b) for a, b in points]
     np.testing.assert_allclose(ds, expect, rtol=0, atol=1e-12)
+
+
+@needs_numba
+@pytest.mark.parametrize("copies", [1, 3, 256])  # 256 = 0 mod 128: unclipped 7-bit fields would read 0
+def test_packed_level_counts_follow_the_literal_rule(copies):
+    """Dynamic mode's per-level counts (7-bit fields of one uint64, clipped every 64 sources) against the
+    rule written out: with ``copies`` identical sources, level i counts ``copies`` where the score e < i,
+    so a pixel passes iff some level i <= copies has e < i, and its depth is (d + copies z') / (1 + copies)."""
+    from mocha_mvs.fusion import kernels
+    from mocha_mvs.fusion.config import DYNAMIC_LEVELS
+
+    rng = np.random.default_rng(11)
+    h, w = 24, 32
+    K = np.array([[30.0, 0.0, 15.3], [0.0, 31.0, 11.8], [0.0, 0.0, 1.0]])
+    ref_T = _look_at(np.array([0.0, 0.0, -10.0]), np.zeros(3))
+    src_T = _look_at(np.array([1.5, 0.2, -10.0]), np.zeros(3))
+    depth_ref = rng.uniform(9.0, 11.0, (h, w)).astype(np.float32)
+    depth_src = (depth_ref * rng.uniform(0.98, 1.02, (h, w))).astype(np.float32)  # scores spread over the levels
+    fwd, back = cpu_path.pixel_matrices(K, ref_T, K[None], src_T[None])
+    ok, dist, rel, z2 = _row_round_trip(depth_ref, depth_src, fwd, back)
+    scale_px, scale_rel = 1.5, 300.0
+    e = np.where(ok, np.maximum(dist * scale_px, rel * scale_rel), np.inf)
+    lo, hi = DYNAMIC_LEVELS[0], DYNAMIC_LEVELS[-1]
+    expect = np.zeros((h, w), dtype=bool)
+    for i in DYNAMIC_LEVELS:
+        expect |= (copies >= i) & (e < i)
+    pool = np.zeros((2, h + 2, w + 2), dtype=np.float32)
+    pool[0, 1:-1, 1:-1], pool[1, 1:-1, 1:-1] = depth_ref, depth_src
+    out_pass, out_value, row_counts = np.empty((h, w), np.uint8), np.empty((h, w)), np.empty(h, np.int64)
+    work = kernels.workspace(h, w, copies, len(DYNAMIC_LEVELS), False)
+    kernels.check_reference(pool, 0, out_pass.view(bool), False, np.ones(copies, np.int64),
+                            np.repeat(fwd, copies, 0), np.repeat(back, copies, 0), mode=kernels.MODE_DYNAMIC,
+                            pixel=0.0, rel=0.0, min_views=0, scale_px=scale_px, scale_rel=scale_rel, level_lo=lo,
+                            level_hi=hi, out_pass=out_pass, out_value=out_value, row_counts=row_counts, work=work,
+                            threads=2)
+    passed = out_pass.view(bool)
+    np.testing.assert_array_equal(passed, expect)
+    assert 0 < expect.sum() < h * w or copies == 1  # the case sorts pixels both ways
+    c = e < hi
+    depth = (depth_ref + copies * np.where(c, z2, 0.0)) / (1 + copies * c)
+    np.testing.assert_allclose(out_value[passed], depth[passed], rtol=1e-12)
+    np.testing.assert_array_equal(row_counts, expect.sum(1))
 
 
 @pytest.fixture(scope="module")

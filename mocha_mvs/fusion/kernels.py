@@ -9,9 +9,13 @@ order, so the points come out row-major, as in the torch path.
 
 Why three loops per row and source, not one loop per pixel over the sources: LLVM vectorises the
 projection and the error loops (4 doubles per AVX2 instruction) but not a loop containing the
-bilinear gather, so the gather runs alone in its own loop. On the 2-core CI machine this split was
-2.2x faster than the one-loop kernel, which was no faster than the torch path (bench/fusion_speed.py,
-docs/BENCHMARKS.md).
+bilinear gather, so the gather runs alone in its own loop, and only loads there: the four corners go
+to row arrays, and their weights, the backward half, the errors and the mode's rule are one
+vectorised loop (:func:`_fold_row`). On the 2-core CI machine the split into passes was 2.2x faster
+than the one-loop kernel (which was no faster than the torch path), and taking the weights and the
+rule out of the gather loop another 1.35x (bench/fusion_speed.py, docs/BENCHMARKS.md). Dynamic mode's
+nine per-level counts are 7-bit fields of one uint64 per pixel, so that one shifted add counts a
+source at every level it passes, instead of nine passes over the row.
 
 Semantics are those of ``consistency.py`` (its module docstring) and ``reference.py``, computed in
 float64 whatever the depth maps' dtype: scalar float64 costs the same as float32 here, and the slow
@@ -45,12 +49,13 @@ _MIN_Z = MIN_VISIBLE_DEPTH
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy", boundscheck=False, fastmath={"contract"})
-def _project_row(row, y, fwd, s, width, height, pitch, u_out, v_out, corner, ok_out):
+def _project_row(row, y, xs, fwd, s, width, height, pitch, u_out, v_out, corner, ok_out):
     """Forward half of the round trip for one row of reference pixels and source ``s`` (vectorised by LLVM).
 
     Writes per pixel the source position (u, v), the flat index of its top-left bilinear corner in the
     zero-padded source map (pitch = width + 2), and whether the sample can be defined: depth > 0, in
     front of the source camera, and (u, v) within one pixel of the image (else all four corners read 0).
+    ``xs`` holds the column numbers as float64 (AVX2 has no vector int64-to-double conversion).
     """
     f00, f01, f02, f03 = fwd[s, 0, 0], fwd[s, 0, 1], fwd[s, 0, 2], fwd[s, 0, 3]
     f10, f11, f12, f13 = fwd[s, 1, 0], fwd[s, 1, 1], fwd[s, 1, 2], fwd[s, 1, 3]
@@ -58,63 +63,148 @@ def _project_row(row, y, fwd, s, width, height, pitch, u_out, v_out, corner, ok_
     w_f, h_f, pitch_f, y_f = np.float64(width), np.float64(height), np.float64(pitch), np.float64(y)
     for x in range(width):
         d = np.float64(row[x])
-        dx = d * np.float64(x)
+        dx = d * xs[x]
         dy = d * y_f
         hz = f20 * dx + f21 * dy + f22 * d + f23
         inv = 1.0 / hz
         u = (f00 * dx + f01 * dy + f02 * d + f03) * inv
         v = (f10 * dx + f11 * dy + f12 * d + f13) * inv
         ok = (d > 0.0) & (hz > _MIN_Z) & (u > -1.0) & (u < w_f) & (v > -1.0) & (v < h_f)
-        # Undefined samples get a harmless position, so that the index below stays inside the map.
+        # Undefined samples read the map's corner (index 0, inside it) and are zeroed after the gather.
         u = u if ok else -0.5
         v = v if ok else -0.5
         u_out[x] = u
         v_out[x] = v
         # int32: AVX2 converts doubles to int32 in vectors, not to int64.
-        corner[x] = np.int32((math.floor(v) + 1.0) * pitch_f + (math.floor(u) + 1.0))
+        corner[x] = np.int32((np.floor(v) + 1.0) * pitch_f + (np.floor(u) + 1.0))
         ok_out[x] = ok
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy", boundscheck=False)
-def _sample_row(src, pitch, u_in, v_in, corner, ok_in, ds_out, width):
-    """Bilinear samples of the zero-padded source map (flat) at the row's positions; 0 where undefined.
+def _gather_row(src, pitch, corner, width, taps):
+    """The four bilinear corners of every pixel of the row, loads only: ``taps[k, x]``, k = 00, 01, 10, 11.
 
-    The zero border is what makes reads outside the image 0, as ``reference.bilinear_zero`` (same
-    weights, same order of the four terms).
+    The one loop LLVM cannot vectorise (AVX2 gathers are slower than scalar loads on this CPU), so it
+    does nothing else: no branch, no arithmetic but the index. The unsigned index spares numba's
+    negative-index wraparound code.
     """
     for x in range(width):
-        if not ok_in[x]:
-            ds_out[x] = 0.0
-            continue
-        u, v = u_in[x], v_in[x]
-        fx = u - math.floor(u)
-        fy = v - math.floor(v)
-        i = corner[x]
-        ds_out[x] = (((1.0 - fx) * (1.0 - fy)) * src[i] + (fx * (1.0 - fy)) * src[i + 1]
-                     + ((1.0 - fx) * fy) * src[i + pitch] + (fx * fy) * src[i + pitch + 1])
+        i = np.uint32(corner[x])
+        taps[0, x] = src[i]
+        taps[1, x] = src[i + np.uint32(1)]
+        taps[2, x] = src[i + np.uint32(pitch)]
+        taps[3, x] = src[i + np.uint32(pitch + 1)]
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", boundscheck=False)
+def _bilinear(u, v, t00, t01, t10, t11):
+    """``reference.bilinear_zero``'s weights and order of terms, without FMA contraction (a function of
+    its own so that the callers' ``contract`` does not reach it)."""
+    fx = u - np.floor(u)
+    fy = v - np.floor(v)
+    return (((1.0 - fx) * (1.0 - fy)) * np.float64(t00) + (fx * (1.0 - fy)) * np.float64(t01)
+            + ((1.0 - fx) * fy) * np.float64(t10) + (fx * fy) * np.float64(t11))
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy", boundscheck=False, fastmath={"contract"})
-def _errors_row(row, y, back, s, u_in, v_in, ds_in, width, dist_out, rel_out, z2_out, ok_out):
-    """Backward half for one row and source ``s``: dist, rel and z' where defined (vectorised by LLVM)."""
+def _round_trip(d, x_f, y_f, u, v, sampled, t00, t01, t10, t11, b00, b01, b02, b03, b10, b11, b12, b13, b20, b21,
+                b22, b23):
+    """Backward half for one pixel: (ok, dist, rel, z'); dist and rel are only meaningful where ok."""
+    ds = _bilinear(u, v, t00, t01, t10, t11)
+    ds = ds if sampled else 0.0
+    su = ds * u
+    sv = ds * v
+    z2 = b20 * su + b21 * sv + b22 * ds + b23
+    ok = (ds > 0.0) & (z2 > _MIN_Z)
+    inv2 = 1.0 / (z2 if ok else 1.0)
+    ex = (b00 * su + b01 * sv + b02 * ds + b03) * inv2 - x_f
+    ey = (b10 * su + b11 * sv + b12 * ds + b13) * inv2 - y_f
+    dist = math.sqrt(ex * ex + ey * ey)
+    rel = abs(z2 - d) / (d if d > 0.0 else 1.0)
+    return ok, dist, rel, z2
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", boundscheck=False, fastmath={"contract"})
+def _errors_row(row, y, xs, back, s, u_in, v_in, sampled, taps, width, dist_out, rel_out, z2_out, ok_out):
+    """Backward half for one row and source ``s`` into row arrays: dist, rel and z' where ok (for tests;
+    the check kernel folds the same :func:`_round_trip` straight into the per-pixel state)."""
     b00, b01, b02, b03 = back[s, 0, 0], back[s, 0, 1], back[s, 0, 2], back[s, 0, 3]
     b10, b11, b12, b13 = back[s, 1, 0], back[s, 1, 1], back[s, 1, 2], back[s, 1, 3]
     b20, b21, b22, b23 = back[s, 2, 0], back[s, 2, 1], back[s, 2, 2], back[s, 2, 3]
     y_f = np.float64(y)
     for x in range(width):
-        d = np.float64(row[x])
-        ds = ds_in[x]
-        su = ds * u_in[x]
-        sv = ds * v_in[x]
-        z2 = b20 * su + b21 * sv + b22 * ds + b23
-        ok = (ds > 0.0) & (z2 > _MIN_Z)
-        inv2 = 1.0 / (z2 if ok else 1.0)
-        ex = (b00 * su + b01 * sv + b02 * ds + b03) * inv2 - np.float64(x)
-        ey = (b10 * su + b11 * sv + b12 * ds + b13) * inv2 - y_f
-        dist_out[x] = math.sqrt(ex * ex + ey * ey)
-        rel_out[x] = abs(z2 - d) / (d if d > 0.0 else 1.0)
+        ok, dist, rel, z2 = _round_trip(np.float64(row[x]), xs[x], y_f, u_in[x], v_in[x], sampled[x], taps[0, x],
+                                        taps[1, x], taps[2, x], taps[3, x], b00, b01, b02, b03, b10, b11, b12, b13,
+                                        b20, b21, b22, b23)
+        dist_out[x] = dist
+        rel_out[x] = rel
         z2_out[x] = z2
         ok_out[x] = ok
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", boundscheck=False, fastmath={"contract"})
+def _fold_row(row, y, xs, back, s, u_in, v_in, sampled, taps, width, mode, pixel, rel_thresh, scale_px, scale_rel,
+              level_lo, n_levels, count, total, packed, scores):
+    """Backward half for one row and source ``s``, folded into the pixels' state by the mode's rule.
+
+    normal: ``count``/``total`` gain the source where dist < pixel and rel < rel_thresh.
+    dynamic: with the score e = max(scale_px dist, scale_rel rel), 7-bit field k of ``packed`` counts
+    the sources with e < level_lo + k (one shifted add for all levels: the source is in field k iff
+    k >= b, b = #levels <= e = clamp(floor(e) - level_lo + 1), exact since the levels are integers);
+    ``count``/``total`` gain it at the loosest level. strictness: ``scores[s]`` = e (inf where undefined).
+    """
+    b00, b01, b02, b03 = back[s, 0, 0], back[s, 0, 1], back[s, 0, 2], back[s, 0, 3]
+    b10, b11, b12, b13 = back[s, 1, 0], back[s, 1, 1], back[s, 1, 2], back[s, 1, 3]
+    b20, b21, b22, b23 = back[s, 2, 0], back[s, 2, 1], back[s, 2, 2], back[s, 2, 3]
+    y_f = np.float64(y)
+    if mode == MODE_NORMAL:
+        for x in range(width):
+            ok, dist, rel, z2 = _round_trip(np.float64(row[x]), xs[x], y_f, u_in[x], v_in[x], sampled[x],
+                                            taps[0, x], taps[1, x], taps[2, x], taps[3, x], b00, b01, b02, b03,
+                                            b10, b11, b12, b13, b20, b21, b22, b23)
+            c = ok & (dist < pixel) & (rel < rel_thresh)
+            count[y, x] += np.int32(c)
+            total[y, x] += z2 if c else 0.0
+        return
+    hi = np.float64(level_lo + n_levels - 1)
+    lo_f = np.float64(level_lo)
+    n_f = np.float64(n_levels)
+    ones = _field_ones(n_levels)
+    if mode == MODE_STRICTNESS:
+        for x in range(width):
+            ok, dist, rel, z2 = _round_trip(np.float64(row[x]), xs[x], y_f, u_in[x], v_in[x], sampled[x],
+                                            taps[0, x], taps[1, x], taps[2, x], taps[3, x], b00, b01, b02, b03,
+                                            b10, b11, b12, b13, b20, b21, b22, b23)
+            scores[s, y, x] = max(dist * scale_px, rel * scale_rel) if ok else np.inf
+        return
+    for x in range(width):
+        ok, dist, rel, z2 = _round_trip(np.float64(row[x]), xs[x], y_f, u_in[x], v_in[x], sampled[x],
+                                        taps[0, x], taps[1, x], taps[2, x], taps[3, x], b00, b01, b02, b03,
+                                        b10, b11, b12, b13, b20, b21, b22, b23)
+        e = max(dist * scale_px, rel * scale_rel) if ok else np.inf
+        b = min(max(np.floor(e) - lo_f + 1.0, 0.0), n_f)
+        shift = np.uint64(_FIELD_BITS) * np.uint64(np.int32(b))
+        packed[y, x] += (ones << shift) & ones
+        c = e < hi
+        count[y, x] += np.int32(c)
+        total[y, x] += z2 if c else 0.0
+
+
+_FIELD_BITS = 7  # per level in the packed counts: 9 levels in a uint64, counts up to 127
+
+
+@numba.njit(cache=True, nogil=True)
+def _field_ones(n_levels):
+    """A uint64 with a 1 at the low bit of each of the ``n_levels`` fields."""
+    ones = np.uint64(0)
+    for k in range(n_levels):
+        ones |= np.uint64(1) << np.uint64(_FIELD_BITS * k)
+    return ones
+
+
+@numba.njit(cache=True, nogil=True)
+def _field(packed, k):
+    return np.int64((packed >> np.uint64(_FIELD_BITS * k)) & np.uint64((1 << _FIELD_BITS) - 1))
 
 
 @numba.njit(cache=True, nogil=True, parallel=True, error_model="numpy", boundscheck=False)
@@ -123,10 +213,10 @@ def check_reference(depth, ref_slot, keep, use_keep, slots, fwd, back, mode, pix
     """Check every pixel of one reference view against its sources.
 
     The rows are split into one block per thread. Each thread runs source after source over its block,
-    each row through :func:`_project_row`, :func:`_sample_row` and :func:`_errors_row` (one pass over
-    the row per (reference, source) pair), and folds the errors into per-pixel state; the mode's rule
-    follows per pixel. Source-major order keeps one source map's neighbourhood in cache while the
-    block's rows walk over it (1.4x faster than all sources per row, bench/fusion_speed.py).
+    each row through :func:`_project_row`, :func:`_gather_row` and :func:`_fold_row` (one pass over
+    the row per (reference, source) pair), and the mode's rule follows per pixel. Source-major order
+    keeps one source map's neighbourhood in cache while the block's rows walk over it (1.4x faster than
+    all sources per row, bench/fusion_speed.py).
 
     Args:
         depth: V x (H + 2) x (W + 2) float32 pool of depth maps with a zero border (0 = invalid); the
@@ -135,7 +225,8 @@ def check_reference(depth, ref_slot, keep, use_keep, slots, fwd, back, mode, pix
         slots: S int64 pool slots of the ranked sources.
         fwd, back: S x 3 x 4 float64 (module docstring).
         mode: MODE_NORMAL (``pixel``, ``rel``, ``min_views``), MODE_DYNAMIC (``scale_px``,
-            ``scale_rel``, levels ``level_lo..level_hi``) or MODE_STRICTNESS (same levels, base scales).
+            ``scale_rel``, levels ``level_lo..level_hi``, at most 9) or MODE_STRICTNESS (same levels,
+            base scales).
         out_pass: H x W uint8, set to 1 where the pixel passes (normal, dynamic) or was checked (strictness).
         out_value: H x W float64, the averaged depth where it passes, or q (inf: cannot pass).
         row_counts: H int64, per row the number of pixels set in ``out_pass``.
@@ -146,12 +237,17 @@ def check_reference(depth, ref_slot, keep, use_keep, slots, fwd, back, mode, pix
     Returns:
         (pixels with depth, pixels checked).
     """
-    masked, count, total, level_counts, scores = work
+    masked, count, total, packed, scores = work
     height, width = depth.shape[1] - 2, depth.shape[2] - 2
     pitch = width + 2
     n_src = slots.shape[0]
     n_levels = level_hi - level_lo + 1
+    if mode != MODE_NORMAL and n_levels * _FIELD_BITS > 64:
+        raise ValueError("at most 9 dynamic levels fit the packed counts")
+    # A field holds 127: every 64 sources, counts above level_hi (which no test needs) are clipped.
+    clip_every = 64
     flat = depth.reshape(depth.shape[0], -1)
+    xs = np.arange(width).astype(np.float64)
     valid_rows = np.zeros(height, dtype=np.int64)
     checked_rows = np.zeros(height, dtype=np.int64)
     for t in prange(threads):
@@ -160,11 +256,7 @@ def check_reference(depth, ref_slot, keep, use_keep, slots, fwd, back, mode, pix
         v = np.empty(width)
         corner = np.empty(width, dtype=np.int32)
         sampled = np.empty(width, dtype=np.bool_)
-        ds = np.empty(width)
-        dist = np.empty(width)
-        r = np.empty(width)
-        z2 = np.empty(width)
-        ok = np.empty(width, dtype=np.bool_)
+        taps = np.empty((4, width), dtype=np.float32)
         ranked = np.empty(n_src)
         for y in range(y_lo, y_hi):
             n_valid = 0
@@ -179,39 +271,23 @@ def check_reference(depth, ref_slot, keep, use_keep, slots, fwd, back, mode, pix
                 masked[y, x] = d
                 count[y, x] = 0
                 total[y, x] = 0.0
-            if mode == MODE_DYNAMIC:  # the only mode that counts per level
-                for k in range(n_levels):
-                    level_counts[k, y, :] = 0
+                packed[y, x] = 0
             valid_rows[y] = n_valid
             checked_rows[y] = n_checked
         for s in range(n_src):
             src = flat[slots[s]]
             for y in range(y_lo, y_hi):
                 row = masked[y]
-                _project_row(row, y, fwd, s, width, height, pitch, u, v, corner, sampled)
-                _sample_row(src, pitch, u, v, corner, sampled, ds, width)
-                _errors_row(row, y, back, s, u, v, ds, width, dist, r, z2, ok)
-                if mode == MODE_NORMAL:
+                _project_row(row, y, xs, fwd, s, width, height, pitch, u, v, corner, sampled)
+                _gather_row(src, pitch, corner, width, taps)
+                _fold_row(row, y, xs, back, s, u, v, sampled, taps, width, mode, pixel, rel, scale_px, scale_rel,
+                          level_lo, n_levels, count, total, packed, scores)
+                if mode == MODE_DYNAMIC and (s + 1) % clip_every == 0:
                     for x in range(width):
-                        c = ok[x] & (dist[x] < pixel) & (r[x] < rel)
-                        count[y, x] += c
-                        total[y, x] += z2[x] if c else 0.0
-                    continue
-                for x in range(width):
-                    dist[x] = max(dist[x] * scale_px, r[x] * scale_rel) if ok[x] else np.inf
-                if mode == MODE_STRICTNESS:
-                    for x in range(width):
-                        scores[s, y, x] = dist[x]
-                    continue
-                # Dynamic: per level i, the sources with score < i so far; the loosest level's depths.
-                for k in range(n_levels):
-                    bound = np.float64(level_lo + k)
-                    for x in range(width):
-                        level_counts[k, y, x] += dist[x] < bound
-                for x in range(width):
-                    c = dist[x] < level_hi
-                    count[y, x] += c
-                    total[y, x] += z2[x] if c else 0.0
+                        clipped = np.uint64(0)
+                        for k in range(n_levels):
+                            clipped |= np.uint64(min(_field(packed[y, x], k), level_hi)) << np.uint64(_FIELD_BITS * k)
+                        packed[y, x] = clipped
         for y in range(y_lo, y_hi):
             n_out = 0
             for x in range(width):
@@ -238,10 +314,10 @@ def check_reference(depth, ref_slot, keep, use_keep, slots, fwd, back, mode, pix
                 if mode == MODE_NORMAL:
                     passed = count[y, x] >= min_views
                 else:
-                    # Level i passes with at least i sources consistent at it (literally, no sort).
+                    # Level i passes with at least i sources consistent at it.
                     passed = False
                     for k in range(n_levels):
-                        if level_counts[k, y, x] >= level_lo + k:
+                        if _field(packed[y, x], k) >= level_lo + k:
                             passed = True
                 if passed:
                     out_pass[y, x] = 1
@@ -255,11 +331,11 @@ def workspace(height: int, width: int, n_src: int, n_levels: int, strictness: bo
     """The per-pixel state of :func:`check_reference`, allocated once per scan and reused per view.
 
     (masked reference depth H x W float32, consistent count H x W int32, depth sum H x W float64,
-    per-level counts L x H x W uint8, all scores S x H x W float64 (strictness only, else 1 x 1 x 1)).
+    packed per-level counts H x W uint64, all scores S x H x W float64 (strictness only, else 1 x 1 x 1)).
     """
     scores = np.empty((n_src, height, width) if strictness else (1, 1, 1))
     return (np.empty((height, width), dtype=np.float32), np.empty((height, width), dtype=np.int32),
-            np.empty((height, width)), np.empty((n_levels, height, width), dtype=np.uint8), scores)
+            np.empty((height, width)), np.empty((height, width), dtype=np.uint64), scores)
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
