@@ -109,7 +109,7 @@ def run_one(root: Path, mode: str, threads: int, device: str, backend: str) -> d
     import torch
 
     from mocha_mvs.fusion.config import FusionConfig
-    from mocha_mvs.fusion.fuse import fuse_scan, write_cloud
+    from mocha_mvs.fusion.fuse import fuse_scan
     from mocha_mvs.fusion.inputs import open_inputs
 
     torch.set_num_threads(threads)
@@ -117,10 +117,10 @@ def run_one(root: Path, mode: str, threads: int, device: str, backend: str) -> d
     cpu_at_start = usage.ru_utime + usage.ru_stime
     start = time.perf_counter()
     inputs = open_inputs(root / "scan", root / "depths")
-    result = fuse_scan(inputs, FusionConfig(mode=mode), device=device, backend=backend)
-    fused = time.perf_counter()
-    write_cloud(root / f"{mode}.ply", result)
+    # As mocha fuse without post-processing: the PLY streams to disk during the checks.
+    result = fuse_scan(inputs, FusionConfig(mode=mode), device=device, backend=backend, out=root / f"{mode}.ply")
     end = time.perf_counter()
+    fused = end - result.finish_seconds
     usage = resource.getrusage(resource.RUSAGE_SELF)
     h, w = inputs.size
     checks = sum(len(s) for _, s in inputs.pairs) * h * w
@@ -175,9 +175,10 @@ def gather_seconds_per_check(root: Path, threads: int) -> float | None:
         height, width = depth.shape[1] - 2, depth.shape[2] - 2
         flat = depth.reshape(depth.shape[0], -1)
         total = np.zeros(threads)
-        xs = np.arange(width).astype(np.float64)
+        xs = np.arange(width).astype(fwd.dtype)
         for t in numba.prange(threads):
-            u, v, taps = np.empty(width), np.empty(width), np.zeros((4, width), dtype=np.float32)
+            u, v = np.empty(width, dtype=fwd.dtype), np.empty(width, dtype=fwd.dtype)
+            taps = np.zeros((4, width), dtype=np.float32)
             corner, ok = np.empty(width, dtype=np.int32), np.empty(width, dtype=np.bool_)
             for s in range(slots.shape[0]):
                 for y in range(t * height // threads, (t + 1) * height // threads):
@@ -191,7 +192,7 @@ def gather_seconds_per_check(root: Path, threads: int) -> float | None:
     numba.set_num_threads(threads)
     inputs = open_inputs(root / "scan", root / "depths")
     pool = cpu_path.DepthPool(inputs, capacity=cpu_path.pool_capacity(inputs))
-    reader = cpu_path._Reader(inputs, pool, confidence_thresh=None, images=False)
+    reader = cpu_path._Reader(inputs, pool, confidence_thresh=None, images=False, dtype=np.float32)
     items = [reader(i) for i in range(min(3, len(inputs.pairs)))]
     times = {True: [], False: []}
     for rep in range(4):

@@ -153,11 +153,13 @@ def test_fusion_matches_numpy_reference(noisy_scan, name, backend):
     assert len(fast) == total
 
 
-def test_torch_float32_path_agrees_with_reference(noisy_scan):
-    config = CONFIGS["dynamic"]
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("mode", ["normal", "dynamic"])
+def test_float32_checks_agree_with_reference(noisy_scan, backend, mode):
+    config = CONFIGS[mode]
     ref = reference.fuse_reference(noisy_scan["views"], open_inputs(noisy_scan["scan"], noisy_scan["depths"]).pairs,
                                    config, errors=noisy_scan["errors"])
-    fast = _fast(noisy_scan, config, dtype=torch.float32)
+    fast = _fast(noisy_scan, config, dtype=torch.float32, backend=backend)
     for r, mask in ref["masks"].items():
         mine = np.zeros(mask.size, dtype=bool)
         mine[fast.pixel[fast.view == r]] = True

@@ -96,7 +96,7 @@ def test_bilinear_samples_equal_the_reference_at_borders_and_outside():
     corner = ((np.floor(v) + 1) * (w + 2) + np.floor(u) + 1).astype(np.int32)
     taps = np.empty((4, n), dtype=np.float32)
     kernels._gather_row(padded.reshape(-1), w + 2, corner, n, taps)
-    ds = [kernels._bilinear(a, b, *t) for a, b, t in zip(u, v, taps.T)]
+    ds = [kernels._bilinear(a, b, 1.0, *t.astype(np.float64)) for a, b, t in zip(u, v, taps.T, strict=True)]
     expect = [reference.bilinear_zero(image.astype(np.float64), a, b) for a, b in points]
     np.testing.assert_allclose(ds, expect, rtol=0, atol=1e-12)
 
@@ -187,7 +187,7 @@ def test_a_small_pool_reads_maps_again_and_gives_the_same_cloud(small_scan, mode
 def test_numba_and_torch_float64_give_the_same_points(small_scan, mode):
     scan, depths = small_scan
     config = FusionConfig(mode=mode)
-    a = fuse_scan(open_inputs(scan, depths), config, backend="numba", keep_pixels=True)
+    a = fuse_scan(open_inputs(scan, depths), config, backend="numba", dtype=torch.float64, keep_pixels=True)
     b = fuse_scan(open_inputs(scan, depths), config, backend="torch", dtype=torch.float64, keep_pixels=True)
     np.testing.assert_array_equal(a.pixel, b.pixel)
     np.testing.assert_array_equal(a.rgb, b.rgb)
@@ -286,3 +286,65 @@ def test_fused_result_is_its_own_ply_records(small_scan, tmp_path):
     cloud = read_ply(tmp_path / "c.ply")
     np.testing.assert_array_equal(cloud.xyz, result.xyz)
     np.testing.assert_array_equal(cloud.rgb, result.rgb)
+
+
+# ---- streaming the cloud to its PLY --------------------------------------------------------------------
+
+@pytest.mark.parametrize("backend", ["numba", "torch"])
+def test_streamed_ply_holds_the_points_fused_in_memory(small_scan, tmp_path, backend):
+    if backend == "numba" and not cpu_path.numba_available():
+        pytest.skip("numba is not installed")
+    scan, depths = small_scan
+    config = FusionConfig(mode="dynamic")
+    in_memory = fuse_scan(open_inputs(scan, depths), config, backend=backend)
+    streamed = fuse_scan(open_inputs(scan, depths), config, backend=backend, out=tmp_path / "s.ply")
+    assert streamed.xyz is None and streamed.path == str(tmp_path / "s.ply") and streamed.finish_seconds >= 0
+    assert len(streamed) == len(in_memory) and streamed.stats == in_memory.stats
+    body = (tmp_path / "s.ply").read_bytes().split(b"end_header\n", 1)[1]
+    assert body == in_memory.vertex.tobytes()
+    cloud = read_ply(tmp_path / "s.ply")
+    np.testing.assert_array_equal(cloud.xyz, in_memory.xyz)
+    np.testing.assert_array_equal(cloud.rgb, in_memory.rgb)
+    assert [p.name for p in tmp_path.iterdir()] == ["s.ply"]  # no temporary left beside it
+
+
+def test_streamed_header_is_rewritten_in_place_and_read_by_plyfile_and_open3d(tmp_path):
+    import open3d as o3d
+
+    from mocha_mvs.io.ply import PointStream
+
+    records = point_buffer(12345)
+    records["xyz"] = np.random.default_rng(0).random((12345, 3), dtype=np.float32)
+    records["rgb"] = 9
+    with PointStream(tmp_path / "p.ply", records.dtype, sync_bytes=50_000) as stream:
+        for chunk in np.array_split(records, 7):
+            stream.write(chunk)
+    data = (tmp_path / "p.ply").read_bytes()
+    head, body = data.split(b"end_header\n", 1)
+    assert b"element vertex 12345\n" in head and body == records.tobytes()
+    assert len(plyfile.PlyData.read(str(tmp_path / "p.ply"))["vertex"].data) == 12345
+    np.testing.assert_array_equal(np.asarray(o3d.io.read_point_cloud(str(tmp_path / "p.ply")).points),
+                                  records["xyz"].astype(np.float64))
+
+
+def test_a_failed_stream_leaves_no_file(tmp_path, small_scan, monkeypatch):
+    from mocha_mvs.io.ply import PointStream
+
+    records = point_buffer(10)
+    records["xyz"], records["rgb"] = 1.0, 2
+
+    def disk_full(self, chunk):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(PointStream, "_append", disk_full)
+    with pytest.raises(OSError, match="No space"), PointStream(tmp_path / "p.ply", records.dtype) as stream:
+        stream.write(records)
+    assert list(tmp_path.iterdir()) == []
+    monkeypatch.undo()
+    # Fusion that fails (no point survives anywhere) streams nothing under the name either.
+    scan, depths = small_scan
+    with pytest.raises(MochaInputError, match="no point survived"):
+        fuse_scan(open_inputs(scan, depths), FusionConfig(mode="normal", min_views=99), out=tmp_path / "f.ply")
+    assert list(tmp_path.iterdir()) == []
+    with pytest.raises(ValueError, match="keep_pixels"):
+        fuse_scan(open_inputs(scan, depths), FusionConfig(), keep_pixels=True, out=tmp_path / "g.ply")

@@ -61,7 +61,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--overwrite", action="store_true", help="re-fuse scans whose output exists")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     p.add_argument("--float64", action="store_true",
-                   help="run the torch path's checks in float64 (slower; the numba kernels always do)")
+                   help="run the consistency checks in float64 (slower: 1.6x on the numba kernels)")
     p.add_argument("--backend", default="auto", choices=["auto", "numba", "torch"],
                    help="auto (default): the numba kernels on the CPU where numba is installed (the fast extra), "
                    "else the torch path; the torch path is the one on CUDA")

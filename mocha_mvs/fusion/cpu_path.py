@@ -136,9 +136,10 @@ def _mode_arguments(config: FusionConfig, t: float | None) -> dict:
 class _Reader:
     """What the kernels need for one reference view, read (in a background thread) ahead of its turn."""
 
-    def __init__(self, inputs: FusionInputs, pool: DepthPool, *, confidence_thresh: float | None, images: bool):
+    def __init__(self, inputs: FusionInputs, pool: DepthPool, *, confidence_thresh: float | None, images: bool,
+                 dtype: np.dtype):
         self.inputs, self.pool = inputs, pool
-        self.confidence_thresh, self.images = confidence_thresh, images
+        self.confidence_thresh, self.images, self.dtype = confidence_thresh, images, dtype
 
     def __call__(self, index: int, busy: frozenset[int] = frozenset()) -> dict:
         """Item ``index``; the views in ``busy`` (those of the item the kernels work on) keep their slots."""
@@ -152,8 +153,10 @@ class _Reader:
         cams = [self.inputs.camera(v) for v in (ref, *srcs)]
         item["K"], item["cam_T_world"] = np.asarray(cams[0][0], dtype=np.float64), cams[0][1]
         if srcs:
-            item["fwd"], item["back"] = pixel_matrices(cams[0][0], cams[0][1], np.stack([c[0] for c in cams[1:]]),
-                                                       np.stack([c[1] for c in cams[1:]]))
+            # Composed in float64, then rounded to the dtype the kernels compute in.
+            fwd, back = pixel_matrices(cams[0][0], cams[0][1], np.stack([c[0] for c in cams[1:]]),
+                                       np.stack([c[1] for c in cams[1:]]))
+            item["fwd"], item["back"] = fwd.astype(self.dtype), back.astype(self.dtype)
         item["image"] = self.inputs.image(ref) if self.images else None
         return item
 
@@ -178,12 +181,12 @@ def _outputs(inputs: FusionInputs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.empty((h, w), dtype=np.uint8), np.empty((h, w), dtype=np.float64), np.empty(h, dtype=np.int64)
 
 
-def _workspace(inputs: FusionInputs, strictness: bool) -> tuple:
+def _workspace(inputs: FusionInputs, strictness: bool, dtype: np.dtype) -> tuple:
     from mocha_mvs.fusion import kernels
 
     h, w = inputs.size
     most = max((len(s) for _, s in inputs.pairs), default=1)
-    return kernels.workspace(h, w, max(most, 1), len(DYNAMIC_LEVELS), strictness)
+    return kernels.workspace(h, w, max(most, 1), len(DYNAMIC_LEVELS), strictness, dtype)
 
 
 def _check(item: dict, pool: DepthPool, mode_args: dict, out_pass, out_value, row_counts, work) -> tuple[int, int]:
@@ -206,13 +209,14 @@ def _check(item: dict, pool: DepthPool, mode_args: dict, out_pass, out_value, ro
     return int(n_valid), int(n_checked)
 
 
-def view_strictness(inputs: FusionInputs, pool: DepthPool) -> list[tuple[np.ndarray, int]]:
-    """Per reference view, (q of its checked pixels, its pixel count), as the torch path's ``_igev_t`` uses."""
+def view_strictness(inputs: FusionInputs, pool: DepthPool, *, dtype: np.dtype) -> list[tuple[np.ndarray, int]]:
+    """Per reference view, (q of its checked pixels, its pixel count), as the torch path's ``_igev_t`` uses;
+    checked in ``dtype`` (float32 or float64)."""
     _follow_torch_threads()
     out_pass, out_value, row_counts = _outputs(inputs)
     mode_args = _mode_arguments(FusionConfig(mode="igev"), None)
-    reader = _Reader(inputs, pool, confidence_thresh=None, images=False)
-    work = _workspace(inputs, strictness=True)
+    reader = _Reader(inputs, pool, confidence_thresh=None, images=False, dtype=dtype)
+    work = _workspace(inputs, strictness=True, dtype=dtype)
     strictness = []
     for item in _ahead(reader, len(inputs.pairs)):
         _check(item, pool, mode_args, out_pass, out_value, row_counts, work)
@@ -220,9 +224,10 @@ def view_strictness(inputs: FusionInputs, pool: DepthPool) -> list[tuple[np.ndar
     return strictness
 
 
-def fuse_views(inputs: FusionInputs, config: FusionConfig, t: float | None, pool: DepthPool, *, xyz: np.ndarray,
-               rgb: np.ndarray, pixels: np.ndarray | None, record: Callable) -> int:
-    """Fuse every reference view into ``xyz`` / ``rgb`` (/ ``pixels``) from row 0; returns the number of points.
+def fuse_views(inputs: FusionInputs, config: FusionConfig, t: float | None, pool: DepthPool, *, sink,
+               record: Callable, dtype: np.dtype) -> int:
+    """Fuse every reference view into ``sink`` (:mod:`mocha_mvs.fusion.sink`), with the checks in ``dtype``
+    (float32 or float64); returns the number of points.
 
     ``record(ref, srcs, n_valid, n_checked, points)`` is called for each view, in pair.txt order.
     """
@@ -232,18 +237,19 @@ def fuse_views(inputs: FusionInputs, config: FusionConfig, t: float | None, pool
     out_pass, out_value, row_counts = _outputs(inputs)
     mode_args = _mode_arguments(config, t)
     thresh = config.conf_thresh if (config.uses_confidence and inputs.use_confidence) else None
-    reader = _Reader(inputs, pool, confidence_thresh=thresh, images=True)
-    keep_pixels = pixels is not None
-    pixels = pixels if keep_pixels else np.empty(0, dtype=np.int32)
-    work = _workspace(inputs, strictness=False)
+    reader = _Reader(inputs, pool, confidence_thresh=thresh, images=True, dtype=dtype)
+    no_pixels = np.empty(0, dtype=np.int32)
+    work = _workspace(inputs, strictness=False, dtype=dtype)
     n = 0
     for item in _ahead(reader, len(inputs.pairs)):
         n_valid, n_checked = _check(item, pool, mode_args, out_pass, out_value, row_counts, work)
-        m = 0
-        if item["srcs"] and row_counts.sum():
+        m = int(row_counts.sum()) if item["srcs"] else 0
+        if m:
             world_T_cam = np.linalg.inv(np.asarray(item["cam_T_world"], dtype=np.float64))
-            m = int(kernels.emit_points(out_pass, out_value, row_counts, np.linalg.inv(item["K"]), world_T_cam,
-                                        item["image"], n, xyz, rgb, pixels, keep_pixels))
+            xyz, rgb, pixels = sink.reserve(m)
+            kernels.emit_points(out_pass, out_value, row_counts, np.linalg.inv(item["K"]), world_T_cam, item["image"],
+                                0, xyz, rgb, no_pixels if pixels is None else pixels, pixels is not None)
+            sink.commit(m)
         record(item["ref"], item["srcs"], n_valid, n_checked, m)
         n += m
     return n

@@ -3,11 +3,12 @@
 For every reference view (in pair.txt order): confidence filter, geometric consistency against its
 ranked sources, the mode's pass rule (``config.py``), depth averaging over the sources consistent at
 the loosest level, back-projection to world coordinates and colours from the reference image, written
-straight into the PLY's records (:func:`mocha_mvs.io.ply.point_buffer`).
+straight into the PLY's records (:func:`mocha_mvs.io.ply.point_buffer`): all kept in memory, or
+streamed into the PLY file while the next views are checked (``fuse_scan(..., out=)``, ``sink.py``).
 
 Two backends compute it (:func:`resolve_backend`): the numba kernels on the CPU (``cpu_path.py``,
-``kernels.py``; float64 throughout), where numba is installed, and the torch path (``consistency.py``)
-everywhere else and on CUDA. Both are held to the numpy reference (``reference.py``) by the tests.
+``kernels.py``), where numba is installed, and the torch path (``consistency.py``) everywhere else and
+on CUDA. Both are held to the numpy reference (``reference.py``) by the tests.
 
 In the torch path views stream through: one reference's pixels are processed in chunks of ``chunk``
 pixels against all its sources, and depth maps sit in a byte-bounded cache. What depends on the
@@ -48,7 +49,8 @@ from mocha_mvs.fusion.consistency import (
     source_batch,
 )
 from mocha_mvs.fusion.inputs import FusionInputs, open_inputs
-from mocha_mvs.io.ply import point_buffer, write_ply, write_points
+from mocha_mvs.fusion.sink import MemorySink, PlySink
+from mocha_mvs.io.ply import PointStream, point_buffer, write_ply, write_points
 
 __all__ = ["FusionResult", "ViewStats", "FusedPly", "DeviceSettings", "fuse_scan", "fuse_to_ply", "write_cloud",
            "official_name", "console_log", "device_settings", "upload", "DEFAULT_CHUNK", "CUDA_CHUNK",
@@ -87,25 +89,30 @@ class FusionResult:
     """A fused cloud.
 
     Attributes:
-        xyz: N x 3 float32 world points (mm for DTU).
-        rgb: N x 3 uint8 colours from the reference images.
+        xyz: N x 3 float32 world points (mm for DTU), or None where they were streamed to ``path``.
+        rgb: N x 3 uint8 colours from the reference images, or None likewise.
         pixel: N int32 flat pixel index (``y * W + x``) of each point in its reference view, or None
             unless asked for (``fuse_scan(..., keep_pixels=True)``).
         stats: one :class:`ViewStats` per reference view, in the order of the points.
         t: the t of the dynamic levels used (None in ``normal`` mode).
         vertex: the PLY records (:func:`mocha_mvs.io.ply.point_buffer`) that ``xyz`` and ``rgb`` are
             views of, or None.
+        path: the PLY the points were streamed to (``fuse_scan(..., out=...)``), or None.
+        finish_seconds: for a streamed PLY, the seconds from the last view's points to the file in
+            place (the writes still queued, the header, the fsync).
     """
 
-    xyz: np.ndarray
-    rgb: np.ndarray
+    xyz: np.ndarray | None
+    rgb: np.ndarray | None
     pixel: np.ndarray | None = None
     stats: list[ViewStats] = field(default_factory=list)
     t: float | None = None
     vertex: np.ndarray | None = None
+    path: str | None = None
+    finish_seconds: float | None = None
 
     def __len__(self) -> int:
-        return int(self.xyz.shape[0])
+        return sum(s.points for s in self.stats)
 
     @property
     def view(self) -> np.ndarray:
@@ -321,7 +328,7 @@ def resolve_backend(backend: str, device: torch.device) -> str:
 def fuse_scan(inputs: FusionInputs, config: FusionConfig, *, device: str | torch.device = "cpu",
               dtype: torch.dtype = torch.float32, chunk: int | None = None, resident_bytes: int | None = None,
               pin: bool | None = None, backend: str = "auto", log: Callable[[str], None] | None = None,
-              keep_pixels: bool = False) -> FusionResult:
+              keep_pixels: bool = False, out: str | os.PathLike | None = None) -> FusionResult:
     """Fuse every reference view of ``inputs``.
 
     Args:
@@ -329,7 +336,7 @@ def fuse_scan(inputs: FusionInputs, config: FusionConfig, *, device: str | torch
         config: mode and thresholds.
         device: ``auto``, ``cpu``, ``cuda`` or ``cuda:N`` (:func:`mocha_mvs.device.resolve_device`).
         dtype: working dtype of the torch path's checks (float32; float64 for the equivalence tests),
-            on any device. The numba kernels compute in float64 whatever it is.
+            on any device, and in the numba kernels.
         chunk, resident_bytes, pin: the torch path's :class:`DeviceSettings`; None: the device's
             default (:func:`device_settings`). On the CPU the points do not depend on them, bit for
             bit, for any chunk of 134 pixels or more (:func:`_chunks`).
@@ -337,6 +344,9 @@ def fuse_scan(inputs: FusionInputs, config: FusionConfig, *, device: str | torch
             (:func:`resolve_backend`).
         log: receives one line per event worth telling the user (warnings included).
         keep_pixels: also return each point's pixel index (4 bytes a point; for tests and analysis).
+        out: stream the points into this binary PLY (atomic: it appears complete, or not at all) while
+            the views are checked, instead of returning them (:class:`mocha_mvs.fusion.sink.PlySink`):
+            the disk writes during the checks, and memory holds two views' points, not the scan's.
 
     Raises:
         MochaInputError: bad inputs, a GPU asked for where there is none, or no point survived in any view.
@@ -344,14 +354,8 @@ def fuse_scan(inputs: FusionInputs, config: FusionConfig, *, device: str | torch
     log = log or (lambda msg: None)
     device = resolve_device(device)
     backend = resolve_backend(backend, device)
-    # Output records sized for every pixel of every reference view: np.empty only reserves address
-    # space, and pages become resident as points are written, so RSS follows the real point count.
-    # (Per-view arrays concatenated at the end sat in the malloc heap and doubled the peak.) They are
-    # the PLY's records, so writing the file copies nothing.
-    bound = len(inputs.pairs) * inputs.size[0] * inputs.size[1]
-    vertex = point_buffer(bound)
-    xyz, rgb = vertex["xyz"], vertex["rgb"]
-    pixels = np.empty(bound if keep_pixels else 0, dtype=np.int32)
+    if out is not None and keep_pixels:
+        raise ValueError("keep_pixels needs the points in memory, not streamed to out")
     stats: list[ViewStats] = []
 
     def record(ref: int, srcs: list[int], n_valid: int, n_checked: int, points: int) -> None:
@@ -363,35 +367,54 @@ def fuse_scan(inputs: FusionInputs, config: FusionConfig, *, device: str | torch
             log(f"warning: view {ref}: no pixel survived fusion ({n_valid} with depth, {n_checked} after the "
                 "confidence filter)")
 
-    if backend == "numba":
-        t, n = _fuse_numba(inputs, config, xyz, rgb, pixels if keep_pixels else None, record, log)
-    else:
-        t, n = _fuse_torch(inputs, config, device, dtype, chunk, resident_bytes, pin, xyz, rgb,
-                           pixels if keep_pixels else None, record, log)
-    inputs.clear_cache()
-    if n == 0:
-        raise MochaInputError(f"{inputs.depth_dir}: no point survived fusion in any of the {len(inputs.pairs)} "
-                              f"reference views (mode {config.mode}); check the depth maps, the cameras and "
-                              "the confidence threshold")
-    return FusionResult(xyz=xyz[:n], rgb=rgb[:n], pixel=pixels[:n] if keep_pixels else None, stats=stats, t=t,
-                        vertex=vertex[:n])
+    def fuse(sink) -> tuple[float | None, int]:
+        if backend == "numba":
+            t, n = _fuse_numba(inputs, config, dtype, sink, record, log)
+        else:
+            t, n = _fuse_torch(inputs, config, device, dtype, chunk, resident_bytes, pin, sink, record, log)
+        inputs.clear_cache()
+        if n == 0:
+            raise MochaInputError(f"{inputs.depth_dir}: no point survived fusion in any of the {len(inputs.pairs)} "
+                                  f"reference views (mode {config.mode}); check the depth maps, the cameras and "
+                                  "the confidence threshold")
+        return t, n
+
+    if out is not None:
+        with PointStream(out, point_buffer(0).dtype) as stream:
+            t, n = fuse(PlySink(stream, inputs.size[0] * inputs.size[1]))
+            finished = time.perf_counter()
+        return FusionResult(xyz=None, rgb=None, stats=stats, t=t, path=os.fspath(out),
+                            finish_seconds=time.perf_counter() - finished)
+    # Output records sized for every pixel of every reference view: np.empty only reserves address
+    # space, and pages become resident as points are written, so RSS follows the real point count.
+    # (Per-view arrays concatenated at the end sat in the malloc heap and doubled the peak.) They are
+    # the PLY's records, so writing the file copies nothing.
+    sink = MemorySink(len(inputs.pairs) * inputs.size[0] * inputs.size[1], keep_pixels=keep_pixels)
+    t, n = fuse(sink)
+    vertex = sink.vertex[:n]
+    return FusionResult(xyz=vertex["xyz"], rgb=vertex["rgb"], pixel=sink.pixels[:n] if keep_pixels else None,
+                        stats=stats, t=t, vertex=vertex)
 
 
-def _fuse_numba(inputs: FusionInputs, config: FusionConfig, xyz, rgb, pixels, record, log) -> tuple:
+def _fuse_numba(inputs: FusionInputs, config: FusionConfig, dtype: torch.dtype, sink, record, log) -> tuple:
     from mocha_mvs.fusion import cpu_path
+
+    if dtype not in (torch.float32, torch.float64):
+        raise ValueError(f"fusion dtype must be float32 or float64, got {dtype}")
+    np_dtype = np.float64 if dtype == torch.float64 else np.float32
 
     pool = cpu_path.DepthPool(inputs, capacity=cpu_path.pool_capacity(inputs))
     t = None
     if config.mode == "igev":
-        t = _bisect_t(cpu_path.view_strictness(inputs, pool), config, log)
+        t = _bisect_t(cpu_path.view_strictness(inputs, pool, dtype=np_dtype), config, log)
     elif config.mode == "dynamic":
         t = config.dynamic_t
-    n = cpu_path.fuse_views(inputs, config, t, pool, xyz=xyz, rgb=rgb, pixels=pixels, record=record)
+    n = cpu_path.fuse_views(inputs, config, t, pool, sink=sink, record=record, dtype=np_dtype)
     return t, n
 
 
-def _fuse_torch(inputs: FusionInputs, config: FusionConfig, device, dtype, chunk, resident_bytes, pin, xyz, rgb,
-                pixels, record, log) -> tuple:
+def _fuse_torch(inputs: FusionInputs, config: FusionConfig, device, dtype, chunk, resident_bytes, pin, sink, record,
+                log) -> tuple:
     defaults = device_settings(device)
     chunk = defaults.chunk if chunk is None else chunk
     if chunk < 1:
@@ -427,11 +450,13 @@ def _fuse_torch(inputs: FusionInputs, config: FusionConfig, device, dtype, chunk
         # inv, not invert_pose: see consistency.source_batch (6-decimal rotations).
         world_T_cam = torch.linalg.inv(cam_T_world)[None]
         points = transform_points(world_T_cam, (rays * depth_avg.cpu().double())[None])[0]  # 3 x M
-        xyz[n:n + m] = points.T.numpy()
+        xyz, rgb, pixels = sink.reserve(m)
+        xyz[:] = points.T.numpy()
         flat = index.cpu().numpy()
-        rgb[n:n + m] = image.reshape(-1, 3)[flat]
+        rgb[:] = image.reshape(-1, 3)[flat]
         if pixels is not None:
-            pixels[n:n + m] = flat
+            pixels[:] = flat
+        sink.commit(m)
         n += m
     views.clear()
     return t, n
@@ -517,17 +542,16 @@ def fuse_to_ply(scan_dir: str | os.PathLike, depth_dir: str | os.PathLike, out: 
                          train_scan=train_scan, light=light, intrinsics_scale=intrinsics_scale)
     if not inputs.use_confidence and config.uses_confidence:
         log(f"{label}: no confidence/ folder in {depth_dir}: fusing without confidence filtering")
-    result = fuse_scan(inputs, config, device=device, dtype=dtype, backend=backend, log=log)
-    if voxel or outlier_neighbors or normals:
-        from mocha_mvs.fusion.postprocess import postprocess
+    if not (voxel or outlier_neighbors or normals):
+        result = fuse_scan(inputs, config, device=device, dtype=dtype, backend=backend, log=log, out=out)
+        return FusedPly(path=out, label=label, mode=config.mode, result=result, points=len(result),
+                        seconds=time.perf_counter() - start, device=str(device))
+    from mocha_mvs.fusion.postprocess import postprocess
 
-        centres = np.array([inputs.layout.camera(v).center_world for v in inputs.views])
-        xyz, rgb, point_normals = postprocess(result.xyz, result.rgb, voxel=voxel, outlier_neighbors=outlier_neighbors,
-                                              outlier_std=outlier_std, normals=normals, camera_centres=centres)
-        write_ply(out, xyz, rgb=rgb, normals=point_normals)
-        points = len(xyz)
-    else:
-        write_cloud(out, result)
-        points = len(result)
-    return FusedPly(path=out, label=label, mode=config.mode, result=result, points=points,
+    result = fuse_scan(inputs, config, device=device, dtype=dtype, backend=backend, log=log)
+    centres = np.array([inputs.layout.camera(v).center_world for v in inputs.views])
+    xyz, rgb, point_normals = postprocess(result.xyz, result.rgb, voxel=voxel, outlier_neighbors=outlier_neighbors,
+                                          outlier_std=outlier_std, normals=normals, camera_centres=centres)
+    write_ply(out, xyz, rgb=rgb, normals=point_normals)
+    return FusedPly(path=out, label=label, mode=config.mode, result=result, points=len(xyz),
                     seconds=time.perf_counter() - start, device=str(device))

@@ -17,9 +17,10 @@ rule out of the gather loop another 1.35x (bench/fusion_speed.py, docs/BENCHMARK
 nine per-level counts are 7-bit fields of one uint64 per pixel, so that one shifted add counts a
 source at every level it passes, instead of nine passes over the row.
 
-Semantics are those of ``consistency.py`` (its module docstring) and ``reference.py``, computed in
-float64 whatever the depth maps' dtype: scalar float64 costs the same as float32 here, and the slow
-reference, which the tests hold these kernels to, is float64. The matrices are composed in pixel
+Semantics are those of ``consistency.py`` (its module docstring) and ``reference.py``, computed in the
+working dtype of the matrices, as the torch path's ``dtype``: float32 by default (8 lanes per AVX2
+instruction instead of 4: 1.6x faster on the checks), float64 for the tests that hold the kernels to
+the float64 reference (identical masks). The depth maps stay float32 in either case. The matrices are composed in pixel
 coordinates (no ``grid_sample`` normalisation): ``fwd`` maps ``d (x, y, 1)`` of the reference to
 ``z (u, v, 1)`` of the source, ``back`` maps ``d_s (u, v, 1)`` back to ``z' (x', y', 1)``.
 
@@ -30,8 +31,6 @@ cache), so only the first run after an install pays the compilation: 18 s on the
 """
 
 from __future__ import annotations
-
-import math
 
 import numba
 import numpy as np
@@ -55,28 +54,31 @@ def _project_row(row, y, xs, fwd, s, width, height, pitch, u_out, v_out, corner,
     Writes per pixel the source position (u, v), the flat index of its top-left bilinear corner in the
     zero-padded source map (pitch = width + 2), and whether the sample can be defined: depth > 0, in
     front of the source camera, and (u, v) within one pixel of the image (else all four corners read 0).
-    ``xs`` holds the column numbers as float64 (AVX2 has no vector int64-to-double conversion).
+    ``xs`` holds the column numbers in the working dtype T (float32 or float64, that of ``fwd``, ``u_out``
+    and ``v_out``); every constant is a T, since a float64 literal would promote float32 arithmetic.
     """
+    T = xs.dtype.type
     f00, f01, f02, f03 = fwd[s, 0, 0], fwd[s, 0, 1], fwd[s, 0, 2], fwd[s, 0, 3]
     f10, f11, f12, f13 = fwd[s, 1, 0], fwd[s, 1, 1], fwd[s, 1, 2], fwd[s, 1, 3]
     f20, f21, f22, f23 = fwd[s, 2, 0], fwd[s, 2, 1], fwd[s, 2, 2], fwd[s, 2, 3]
-    w_f, h_f, pitch_f, y_f = np.float64(width), np.float64(height), np.float64(pitch), np.float64(y)
+    w_f, h_f, y_f = T(width), T(height), T(y)
+    zero, one, min_z, outside = T(0.0), T(1.0), T(_MIN_Z), T(-0.5)
     for x in range(width):
-        d = np.float64(row[x])
+        d = T(row[x])
         dx = d * xs[x]
         dy = d * y_f
         hz = f20 * dx + f21 * dy + f22 * d + f23
-        inv = 1.0 / hz
+        inv = one / hz
         u = (f00 * dx + f01 * dy + f02 * d + f03) * inv
         v = (f10 * dx + f11 * dy + f12 * d + f13) * inv
-        ok = (d > 0.0) & (hz > _MIN_Z) & (u > -1.0) & (u < w_f) & (v > -1.0) & (v < h_f)
+        ok = (d > zero) & (hz > min_z) & (u > -one) & (u < w_f) & (v > -one) & (v < h_f)
         # Undefined samples read the map's corner (index 0, inside it) and are zeroed after the gather.
-        u = u if ok else -0.5
-        v = v if ok else -0.5
+        u = u if ok else outside
+        v = v if ok else outside
         u_out[x] = u
         v_out[x] = v
-        # int32: AVX2 converts doubles to int32 in vectors, not to int64.
-        corner[x] = np.int32((np.floor(v) + 1.0) * pitch_f + (np.floor(u) + 1.0))
+        # In int32 (exact at any size, unlike a float32 product): floor(u), floor(v) >= -1 here.
+        corner[x] = np.int32((np.int32(np.floor(v)) + 1) * pitch + np.int32(np.floor(u)) + 1)
         ok_out[x] = ok
 
 
@@ -97,30 +99,32 @@ def _gather_row(src, pitch, corner, width, taps):
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy", boundscheck=False)
-def _bilinear(u, v, t00, t01, t10, t11):
-    """``reference.bilinear_zero``'s weights and order of terms, without FMA contraction (a function of
-    its own so that the callers' ``contract`` does not reach it)."""
+def _bilinear(u, v, one, t00, t01, t10, t11):
+    """``reference.bilinear_zero``'s weights and order of terms (inlined where it is called, whose
+    ``contract`` may fuse its products into FMAs: a last-bit difference). All arguments are of one dtype."""
     fx = u - np.floor(u)
     fy = v - np.floor(v)
-    return (((1.0 - fx) * (1.0 - fy)) * np.float64(t00) + (fx * (1.0 - fy)) * np.float64(t01)
-            + ((1.0 - fx) * fy) * np.float64(t10) + (fx * fy) * np.float64(t11))
+    return ((one - fx) * (one - fy)) * t00 + (fx * (one - fy)) * t01 + ((one - fx) * fy) * t10 + (fx * fy) * t11
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy", boundscheck=False, fastmath={"contract"})
 def _round_trip(d, x_f, y_f, u, v, sampled, t00, t01, t10, t11, b00, b01, b02, b03, b10, b11, b12, b13, b20, b21,
-                b22, b23):
-    """Backward half for one pixel: (ok, dist, rel, z'); dist and rel are only meaningful where ok."""
-    ds = _bilinear(u, v, t00, t01, t10, t11)
-    ds = ds if sampled else 0.0
+                b22, b23, zero, one, min_z):
+    """Backward half for one pixel: (ok, dist, rel, z'); dist and rel are only meaningful where ok.
+
+    Every argument but ``sampled`` has the working dtype (``zero``, ``one``, ``min_z``: its constants),
+    and so have the results."""
+    ds = _bilinear(u, v, one, t00, t01, t10, t11)
+    ds = ds if sampled else zero
     su = ds * u
     sv = ds * v
     z2 = b20 * su + b21 * sv + b22 * ds + b23
-    ok = (ds > 0.0) & (z2 > _MIN_Z)
-    inv2 = 1.0 / (z2 if ok else 1.0)
+    ok = (ds > zero) & (z2 > min_z)
+    inv2 = one / (z2 if ok else one)
     ex = (b00 * su + b01 * sv + b02 * ds + b03) * inv2 - x_f
     ey = (b10 * su + b11 * sv + b12 * ds + b13) * inv2 - y_f
-    dist = math.sqrt(ex * ex + ey * ey)
-    rel = abs(z2 - d) / (d if d > 0.0 else 1.0)
+    dist = np.sqrt(ex * ex + ey * ey)
+    rel = np.abs(z2 - d) / (d if d > zero else one)
     return ok, dist, rel, z2
 
 
@@ -128,14 +132,15 @@ def _round_trip(d, x_f, y_f, u, v, sampled, t00, t01, t10, t11, b00, b01, b02, b
 def _errors_row(row, y, xs, back, s, u_in, v_in, sampled, taps, width, dist_out, rel_out, z2_out, ok_out):
     """Backward half for one row and source ``s`` into row arrays: dist, rel and z' where ok (for tests;
     the check kernel folds the same :func:`_round_trip` straight into the per-pixel state)."""
+    T = xs.dtype.type
     b00, b01, b02, b03 = back[s, 0, 0], back[s, 0, 1], back[s, 0, 2], back[s, 0, 3]
     b10, b11, b12, b13 = back[s, 1, 0], back[s, 1, 1], back[s, 1, 2], back[s, 1, 3]
     b20, b21, b22, b23 = back[s, 2, 0], back[s, 2, 1], back[s, 2, 2], back[s, 2, 3]
-    y_f = np.float64(y)
+    y_f, zero, one, min_z = T(y), T(0.0), T(1.0), T(_MIN_Z)
     for x in range(width):
-        ok, dist, rel, z2 = _round_trip(np.float64(row[x]), xs[x], y_f, u_in[x], v_in[x], sampled[x], taps[0, x],
-                                        taps[1, x], taps[2, x], taps[3, x], b00, b01, b02, b03, b10, b11, b12, b13,
-                                        b20, b21, b22, b23)
+        ok, dist, rel, z2 = _round_trip(T(row[x]), xs[x], y_f, u_in[x], v_in[x], sampled[x], T(taps[0, x]),
+                                        T(taps[1, x]), T(taps[2, x]), T(taps[3, x]), b00, b01, b02, b03, b10, b11,
+                                        b12, b13, b20, b21, b22, b23, zero, one, min_z)
         dist_out[x] = dist
         rel_out[x] = rel
         z2_out[x] = z2
@@ -152,42 +157,45 @@ def _fold_row(row, y, xs, back, s, u_in, v_in, sampled, taps, width, mode, pixel
     the sources with e < level_lo + k (one shifted add for all levels: the source is in field k iff
     k >= b, b = #levels <= e = clamp(floor(e) - level_lo + 1), exact since the levels are integers);
     ``count``/``total`` gain it at the loosest level. strictness: ``scores[s]`` = e (inf where undefined).
+    The thresholds are taken in the working dtype (that of ``xs``), and ``total`` sums in it too: with a
+    float64 sum, LLVM vectorises float32 checks 4 lanes wide instead of 8. ``scores`` are float64.
     """
+    T = xs.dtype.type
     b00, b01, b02, b03 = back[s, 0, 0], back[s, 0, 1], back[s, 0, 2], back[s, 0, 3]
     b10, b11, b12, b13 = back[s, 1, 0], back[s, 1, 1], back[s, 1, 2], back[s, 1, 3]
     b20, b21, b22, b23 = back[s, 2, 0], back[s, 2, 1], back[s, 2, 2], back[s, 2, 3]
-    y_f = np.float64(y)
+    y_f, zero, one, min_z = T(y), T(0.0), T(1.0), T(_MIN_Z)
     if mode == MODE_NORMAL:
+        pixel_t, rel_t = T(pixel), T(rel_thresh)
         for x in range(width):
-            ok, dist, rel, z2 = _round_trip(np.float64(row[x]), xs[x], y_f, u_in[x], v_in[x], sampled[x],
-                                            taps[0, x], taps[1, x], taps[2, x], taps[3, x], b00, b01, b02, b03,
-                                            b10, b11, b12, b13, b20, b21, b22, b23)
-            c = ok & (dist < pixel) & (rel < rel_thresh)
+            ok, dist, rel, z2 = _round_trip(T(row[x]), xs[x], y_f, u_in[x], v_in[x], sampled[x], T(taps[0, x]),
+                                            T(taps[1, x]), T(taps[2, x]), T(taps[3, x]), b00, b01, b02, b03, b10,
+                                            b11, b12, b13, b20, b21, b22, b23, zero, one, min_z)
+            c = ok & (dist < pixel_t) & (rel < rel_t)
             count[y, x] += np.int32(c)
-            total[y, x] += z2 if c else 0.0
+            total[y, x] += z2 if c else zero
         return
-    hi = np.float64(level_lo + n_levels - 1)
-    lo_f = np.float64(level_lo)
-    n_f = np.float64(n_levels)
-    ones = _field_ones(n_levels)
+    scale_px_t, scale_rel_t, inf = T(scale_px), T(scale_rel), T(np.inf)
     if mode == MODE_STRICTNESS:
         for x in range(width):
-            ok, dist, rel, z2 = _round_trip(np.float64(row[x]), xs[x], y_f, u_in[x], v_in[x], sampled[x],
-                                            taps[0, x], taps[1, x], taps[2, x], taps[3, x], b00, b01, b02, b03,
-                                            b10, b11, b12, b13, b20, b21, b22, b23)
-            scores[s, y, x] = max(dist * scale_px, rel * scale_rel) if ok else np.inf
+            ok, dist, rel, z2 = _round_trip(T(row[x]), xs[x], y_f, u_in[x], v_in[x], sampled[x], T(taps[0, x]),
+                                            T(taps[1, x]), T(taps[2, x]), T(taps[3, x]), b00, b01, b02, b03, b10,
+                                            b11, b12, b13, b20, b21, b22, b23, zero, one, min_z)
+            scores[s, y, x] = max(dist * scale_px_t, rel * scale_rel_t) if ok else inf
         return
+    hi, lo_f, n_f = T(level_lo + n_levels - 1), T(level_lo), T(n_levels)
+    ones = _field_ones(n_levels)
     for x in range(width):
-        ok, dist, rel, z2 = _round_trip(np.float64(row[x]), xs[x], y_f, u_in[x], v_in[x], sampled[x],
-                                        taps[0, x], taps[1, x], taps[2, x], taps[3, x], b00, b01, b02, b03,
-                                        b10, b11, b12, b13, b20, b21, b22, b23)
-        e = max(dist * scale_px, rel * scale_rel) if ok else np.inf
-        b = min(max(np.floor(e) - lo_f + 1.0, 0.0), n_f)
+        ok, dist, rel, z2 = _round_trip(T(row[x]), xs[x], y_f, u_in[x], v_in[x], sampled[x], T(taps[0, x]),
+                                        T(taps[1, x]), T(taps[2, x]), T(taps[3, x]), b00, b01, b02, b03, b10, b11,
+                                        b12, b13, b20, b21, b22, b23, zero, one, min_z)
+        e = max(dist * scale_px_t, rel * scale_rel_t) if ok else inf
+        b = min(max(np.floor(e) - lo_f + one, zero), n_f)
         shift = np.uint64(_FIELD_BITS) * np.uint64(np.int32(b))
         packed[y, x] += (ones << shift) & ones
         c = e < hi
         count[y, x] += np.int32(c)
-        total[y, x] += z2 if c else 0.0
+        total[y, x] += z2 if c else zero
 
 
 _FIELD_BITS = 7  # per level in the packed counts: 9 levels in a uint64, counts up to 127
@@ -223,7 +231,7 @@ def check_reference(depth, ref_slot, keep, use_keep, slots, fwd, back, mode, pix
             reference is ``depth[ref_slot]``.
         keep: H x W bool, pixels to check (the confidence filter) where ``use_keep``.
         slots: S int64 pool slots of the ranked sources.
-        fwd, back: S x 3 x 4 float64 (module docstring).
+        fwd, back: S x 3 x 4 (module docstring), float32 or float64: the dtype the checks compute in.
         mode: MODE_NORMAL (``pixel``, ``rel``, ``min_views``), MODE_DYNAMIC (``scale_px``,
             ``scale_rel``, levels ``level_lo..level_hi``, at most 9) or MODE_STRICTNESS (same levels,
             base scales).
@@ -247,13 +255,13 @@ def check_reference(depth, ref_slot, keep, use_keep, slots, fwd, back, mode, pix
     # A field holds 127: every 64 sources, counts above level_hi (which no test needs) are clipped.
     clip_every = 64
     flat = depth.reshape(depth.shape[0], -1)
-    xs = np.arange(width).astype(np.float64)
+    xs = np.arange(width).astype(fwd.dtype)
     valid_rows = np.zeros(height, dtype=np.int64)
     checked_rows = np.zeros(height, dtype=np.int64)
     for t in prange(threads):
         y_lo, y_hi = t * height // threads, (t + 1) * height // threads
-        u = np.empty(width)
-        v = np.empty(width)
+        u = np.empty(width, dtype=fwd.dtype)
+        v = np.empty(width, dtype=fwd.dtype)
         corner = np.empty(width, dtype=np.int32)
         sampled = np.empty(width, dtype=np.bool_)
         taps = np.empty((4, width), dtype=np.float32)
@@ -327,15 +335,16 @@ def check_reference(depth, ref_slot, keep, use_keep, slots, fwd, back, mode, pix
     return valid_rows.sum(), checked_rows.sum()
 
 
-def workspace(height: int, width: int, n_src: int, n_levels: int, strictness: bool) -> tuple:
+def workspace(height: int, width: int, n_src: int, n_levels: int, strictness: bool, dtype=np.float64) -> tuple:
     """The per-pixel state of :func:`check_reference`, allocated once per scan and reused per view.
 
-    (masked reference depth H x W float32, consistent count H x W int32, depth sum H x W float64,
-    packed per-level counts H x W uint64, all scores S x H x W float64 (strictness only, else 1 x 1 x 1)).
+    (masked reference depth H x W float32, consistent count H x W int32, depth sum H x W ``dtype`` (the
+    working dtype), packed per-level counts H x W uint64, all scores S x H x W float64 (strictness
+    only, else 1 x 1 x 1)).
     """
     scores = np.empty((n_src, height, width) if strictness else (1, 1, 1))
     return (np.empty((height, width), dtype=np.float32), np.empty((height, width), dtype=np.int32),
-            np.empty((height, width)), np.empty((height, width), dtype=np.uint64), scores)
+            np.empty((height, width), dtype=dtype), np.empty((height, width), dtype=np.uint64), scores)
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)

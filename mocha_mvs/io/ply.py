@@ -21,7 +21,7 @@ import plyfile
 from mocha_mvs.errors import MochaFormatError, MochaInputError
 from mocha_mvs.io.atomic import atomic_open
 
-__all__ = ["PointCloud", "read_ply", "write_ply", "point_buffer", "write_points"]
+__all__ = ["PointCloud", "read_ply", "write_ply", "point_buffer", "write_points", "PointStream"]
 
 
 @dataclass
@@ -129,6 +129,22 @@ def _properties(vertex: np.ndarray, path: str) -> list[tuple[str, np.dtype]]:
     return props
 
 
+def _header(vertex: np.ndarray, n: int, path: str, *, pad_to: int = 0) -> bytes:
+    """The binary PLY header for ``n`` records like ``vertex``; with ``pad_to``, a padding comment makes
+    it exactly ``pad_to`` bytes long (so that a streamed file's header can be rewritten in place)."""
+    lines = ["ply", "format binary_little_endian 1.0", f"element vertex {n}"]
+    lines += [f"property {_PLY_TYPES[dtype]} {name}" for name, dtype in _properties(vertex, path)]
+    lines.append("end_header")
+    text = "\n".join(lines) + "\n"
+    if pad_to:
+        comment = "comment mocha-mvs "
+        fill = pad_to - len(text) - len(comment) - 1
+        if fill < 0:
+            raise ValueError(f"{path}: a PLY header of {len(text)} bytes does not fit {pad_to}")
+        text = text.replace("\nelement", "\n" + comment + " " * fill + "\nelement", 1)
+    return text.encode("ascii")
+
+
 def write_points(path: str | os.PathLike, vertex: np.ndarray) -> None:
     """Write packed vertex records (:func:`point_buffer`, or :func:`write_ply`'s) as binary PLY, atomically.
 
@@ -138,13 +154,81 @@ def write_points(path: str | os.PathLike, vertex: np.ndarray) -> None:
     path = os.fspath(path)
     if vertex.ndim != 1 or vertex.dtype.names is None:
         raise ValueError(f"{path}: expected a 1-D structured array of vertex records")
-    header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(vertex)}"]
-    header += [f"property {_PLY_TYPES[dtype]} {name}" for name, dtype in _properties(vertex, path)]
-    header.append("end_header")
     data = np.ascontiguousarray(vertex)  # a slice [:n] of a buffer is contiguous already: no copy
     with atomic_open(path, "wb") as f:
-        f.write(("\n".join(header) + "\n").encode("ascii"))
+        f.write(_header(vertex, len(vertex), path))
         f.write(memoryview(data.view(np.uint8)))
+
+
+class PointStream:
+    """A binary PLY written while its records are still being made, atomically.
+
+    :meth:`write` hands a block of records to a writer thread and returns at once; the block must not
+    change until the returned future is done. The header reserves room for any vertex count (a
+    padding comment) and is rewritten with the real count at :meth:`close`, which then syncs the file
+    to disk and renames it into place. The writer syncs every ``sync_bytes`` too, so that the disk
+    writes while the caller computes instead of all at the end. Use it as a context manager: an
+    exception inside the block removes the partial file, and nothing appears under ``path``.
+    """
+
+    # The longest header of these records with a 20-digit count, plus a margin for the comment.
+    _COUNT_DIGITS = 20
+
+    def __init__(self, path: str | os.PathLike, records: np.dtype, *, sync_bytes: int = 64 << 20):
+        self.path = os.fspath(path)
+        self._example = np.empty(0, dtype=records)
+        self._header_bytes = len(_header(self._example, 10**self._COUNT_DIGITS - 1, self.path)) + 32
+        self._sync_bytes = sync_bytes
+        self._count = 0
+        self._unsynced = 0
+        self._context = atomic_open(self.path, "wb")
+        self._file = None
+        self._executor = None
+        self._futures = []
+
+    def __enter__(self) -> PointStream:
+        import concurrent.futures
+
+        self._file = self._context.__enter__()
+        self._file.write(_header(self._example, 0, self.path, pad_to=self._header_bytes))
+        self._executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="ply-write")
+        return self
+
+    def write(self, records: np.ndarray):
+        """Append ``records`` (1-D, this stream's dtype) in the writer thread; returns its future."""
+        if records.dtype != self._example.dtype or records.ndim != 1:
+            raise ValueError(f"{self.path}: expected 1-D records of {self._example.dtype}, got {records.dtype}")
+        self._count += len(records)
+        future = self._executor.submit(self._append, records)
+        self._futures.append(future)
+        return future
+
+    def _append(self, records: np.ndarray) -> None:
+        self._file.write(memoryview(np.ascontiguousarray(records).view(np.uint8)))
+        self._unsynced += records.nbytes
+        if self._unsynced >= self._sync_bytes:
+            self._file.flush()
+            os.fdatasync(self._file.fileno())
+            self._unsynced = 0
+
+    def __len__(self) -> int:
+        return self._count
+
+    def __exit__(self, kind, value, traceback) -> bool:
+        self._executor.shutdown(wait=True)
+        if kind is None:
+            try:
+                for future in self._futures:
+                    future.result()  # a failed write (disk full) raises here
+                self._file.seek(0)
+                self._file.write(_header(self._example, self._count, self.path, pad_to=self._header_bytes))
+                self._file.seek(0, os.SEEK_END)
+            except BaseException as error:
+                self._context.__exit__(type(error), error, error.__traceback__)  # removes the partial file
+                raise
+        # atomic_open's exit: flush, fsync and rename, or remove the partial file.
+        self._context.__exit__(kind, value, traceback)
+        return False
 
 
 def write_ply(path: str | os.PathLike, xyz: np.ndarray, rgb: np.ndarray | None = None,
