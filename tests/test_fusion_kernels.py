@@ -33,6 +33,15 @@ def _look_at(centre, target):
     return T
 
 
+def _plane_depth(K, cam_T_world, h, w):
+    """H x W depth of the world plane z = 0 seen by the camera."""
+    R, t = cam_T_world[:3, :3], cam_T_world[:3, 3]
+    centre = -R.T @ t
+    x, y = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    rays = np.stack([x, y, np.ones_like(x)], -1) @ np.linalg.inv(K).T @ R  # world directions, camera z = 1
+    return -centre[2] / rays[..., 2]
+
+
 def _row_round_trip(depth_ref, depth_src, fwd, back):
     """The kernels' three row passes over every row: (defined, dist, rel, z') as H x W arrays."""
     from mocha_mvs.fusion import kernels
@@ -102,45 +111,55 @@ def test_bilinear_samples_equal_the_reference_at_borders_and_outside():
 
 
 @needs_numba
+@pytest.mark.parametrize("width", [32, 850])  # 850: rows of real views' length
 @pytest.mark.parametrize("copies", [1, 3, 256])  # 256 = 0 mod 128: unclipped 7-bit fields would read 0
-def test_packed_level_counts_follow_the_literal_rule(copies):
-    """Dynamic mode's per-level counts (7-bit fields of one uint64, clipped every 64 sources) against the
-    rule written out: with ``copies`` identical sources, level i counts ``copies`` where the score e < i,
-    so a pixel passes iff some level i <= copies has e < i, and its depth is (d + copies z') / (1 + copies)."""
+def test_check_kernel_follows_the_literal_rules(copies, width):
+    """check_reference against the rules written out over the row passes' errors, with ``copies``
+    identical sources. Dynamic (per-level counts in 7-bit fields of one uint64, clipped every 64
+    sources): level i counts ``copies`` where the score e < i, so a pixel passes iff some level
+    i <= copies has e < i. Normal: it passes iff copies >= min_views and dist, rel are under the
+    thresholds. Either way its depth is (d + copies z') / (1 + copies) over the consistent sources."""
     from mocha_mvs.fusion import kernels
     from mocha_mvs.fusion.config import DYNAMIC_LEVELS
 
     rng = np.random.default_rng(11)
-    h, w = 24, 32
-    K = np.array([[30.0, 0.0, 15.3], [0.0, 31.0, 11.8], [0.0, 0.0, 1.0]])
+    h, w = 24, width
+    K = np.array([[0.94 * w, 0.0, w / 2 - 0.7], [0.0, 31.0, 11.8], [0.0, 0.0, 1.0]])
     ref_T = _look_at(np.array([0.0, 0.0, -10.0]), np.zeros(3))
     src_T = _look_at(np.array([1.5, 0.2, -10.0]), np.zeros(3))
-    depth_ref = rng.uniform(9.0, 11.0, (h, w)).astype(np.float32)
-    depth_src = (depth_ref * rng.uniform(0.98, 1.02, (h, w))).astype(np.float32)  # scores spread over the levels
+    # The plane z = 0 seen by both cameras, with noise that spreads the scores over all the levels.
+    depth_ref = (_plane_depth(K, ref_T, h, w) * rng.uniform(0.995, 1.005, (h, w))).astype(np.float32)
+    depth_src = (_plane_depth(K, src_T, h, w) * rng.uniform(0.96, 1.04, (h, w))).astype(np.float32)
     fwd, back = cpu_path.pixel_matrices(K, ref_T, K[None], src_T[None])
     ok, dist, rel, z2 = _row_round_trip(depth_ref, depth_src, fwd, back)
-    scale_px, scale_rel = 1.5, 300.0
-    e = np.where(ok, np.maximum(dist * scale_px, rel * scale_rel), np.inf)
-    lo, hi = DYNAMIC_LEVELS[0], DYNAMIC_LEVELS[-1]
-    expect = np.zeros((h, w), dtype=bool)
-    for i in DYNAMIC_LEVELS:
-        expect |= (copies >= i) & (e < i)
     pool = np.zeros((2, h + 2, w + 2), dtype=np.float32)
     pool[0, 1:-1, 1:-1], pool[1, 1:-1, 1:-1] = depth_ref, depth_src
-    out_pass, out_value, row_counts = np.empty((h, w), np.uint8), np.empty((h, w)), np.empty(h, np.int64)
-    work = kernels.workspace(h, w, copies, len(DYNAMIC_LEVELS), False)
-    kernels.check_reference(pool, 0, out_pass.view(bool), False, np.ones(copies, np.int64),
-                            np.repeat(fwd, copies, 0), np.repeat(back, copies, 0), mode=kernels.MODE_DYNAMIC,
-                            pixel=0.0, rel=0.0, min_views=0, scale_px=scale_px, scale_rel=scale_rel, level_lo=lo,
-                            level_hi=hi, out_pass=out_pass, out_value=out_value, row_counts=row_counts, work=work,
-                            threads=2)
-    passed = out_pass.view(bool)
-    np.testing.assert_array_equal(passed, expect)
-    assert 0 < expect.sum() < h * w or copies == 1  # the case sorts pixels both ways
-    c = e < hi
-    depth = (depth_ref + copies * np.where(c, z2, 0.0)) / (1 + copies * c)
-    np.testing.assert_allclose(out_value[passed], depth[passed], rtol=1e-12)
-    np.testing.assert_array_equal(row_counts, expect.sum(1))
+    lo, hi = DYNAMIC_LEVELS[0], DYNAMIC_LEVELS[-1]
+    scale_px, scale_rel, pixel, rel_thresh, min_views = 1.5, 300.0, 1.0, 0.01, 2
+    e = np.where(ok, np.maximum(dist * scale_px, rel * scale_rel), np.inf)
+    dynamic = np.zeros((h, w), dtype=bool)
+    for i in DYNAMIC_LEVELS:
+        dynamic |= (copies >= i) & (e < i)
+    consistent = {kernels.MODE_DYNAMIC: e < hi, kernels.MODE_NORMAL: ok & (dist < pixel) & (rel < rel_thresh)}
+    normal = consistent[kernels.MODE_NORMAL] & (copies >= min_views)
+    expect = {kernels.MODE_DYNAMIC: dynamic, kernels.MODE_NORMAL: normal}
+    for mode in (kernels.MODE_DYNAMIC, kernels.MODE_NORMAL):
+        out_pass, out_value, row_counts = np.empty((h, w), np.uint8), np.empty((h, w)), np.empty(h, np.int64)
+        work = kernels.workspace(h, w, copies, len(DYNAMIC_LEVELS), False)
+        kernels.check_reference(pool, 0, out_pass.view(bool), False, np.ones(copies, np.int64),
+                                np.repeat(fwd, copies, 0), np.repeat(back, copies, 0), mode=mode, pixel=pixel,
+                                rel=rel_thresh, min_views=min_views, scale_px=scale_px, scale_rel=scale_rel,
+                                level_lo=lo, level_hi=hi, out_pass=out_pass, out_value=out_value,
+                                row_counts=row_counts, work=work, threads=2)
+        passed = out_pass.view(bool)
+        np.testing.assert_array_equal(passed, expect[mode])
+        # The case sorts pixels both ways along the whole row.
+        assert copies == 1 or all(0 < expect[mode][:, x0:x0 + 400].sum() < h * min(400, w - x0)
+                                  for x0 in range(0, w, 400))
+        c = consistent[mode]
+        depth = (depth_ref + copies * np.where(c, z2, 0.0)) / (1 + copies * c)
+        np.testing.assert_allclose(out_value[passed], depth[passed], rtol=1e-12)
+        np.testing.assert_array_equal(row_counts, expect[mode].sum(1))
 
 
 @pytest.fixture(scope="module")
