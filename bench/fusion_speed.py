@@ -5,7 +5,8 @@ for the real DTU scan 24 cameras (../shared/data/dtu_scan24/cams_full, K resized
 the real pair.txt (10 sources per view), 0.1 % depth noise and 2 % outliers; 49 views of 1600x1152 by
 default. More than 49 views are the 49 cameras turned about the scene's axis by multiples of 5 degrees,
 each turned copy keeping the pair list of its original. Each mode runs in a fresh process (so its peak
-RSS is its own) through the calls of ``mocha fuse``: read inputs, fuse, write the PLY.
+RSS is its own) through the calls of ``mocha fuse``: read inputs, fuse while the PLY streams to disk
+(``fuse_scan(..., out=)``), finish the PLY. Both backends check in float32, ``mocha fuse``'s default.
 
 Printed per mode, the median of ``--repeat`` runs of our default backend, beside the anchor timed in the
 same run, interleaved: the torch path (the implementation before the numba kernels, and still the path
@@ -15,7 +16,7 @@ on CUDA). Beside each figure:
 * the memory-bandwidth bound: the bytes that must move (every depth map, confidence map and image
   read once, the PLY written once) over the ``numpy`` copy bandwidth measured in this run;
 * the FMA bound: the round trips' arithmetic (``FMA_PER_CHECK`` per reference-source pixel pair)
-  over the float64 FMA rate of ``torch.mm`` on the same threads, measured in this run;
+  over the float32 FMA rate of ``torch.mm`` on the same threads, measured in this run;
 * the gather bound (numba only): the bilinear samples alone, four loads at the round trips' real
   source positions, timed on three reference views as (projection + samples) - (projection) with the
   kernels' own row passes, and scaled to the scan's checks. No implementation that samples the source
@@ -151,11 +152,11 @@ def copy_bandwidth() -> float:
 
 
 def fma_rate(threads: int) -> float:
-    """float64 FMAs per second of ``torch.mm`` (2048^2) on ``threads`` threads, median of 5."""
+    """float32 FMAs per second of ``torch.mm`` (2048^2) on ``threads`` threads, median of 5."""
     import torch
 
     torch.set_num_threads(threads)
-    a = torch.rand(2048, 2048, dtype=torch.float64)
+    a = torch.rand(2048, 2048, dtype=torch.float32)
     return 2048**3 / _median_seconds(lambda: torch.mm(a, a))
 
 
@@ -249,7 +250,7 @@ def _line(r: dict, copy_bw: float, fmas: float, threads: int, gather: float | No
     fma_s = r["checks"] * FMA_PER_CHECK / fmas
     gather_note = "" if gather is None else (f", gather {gather * r['checks']:.2f} s "
                                              f"({100 * gather * r['checks'] / r['seconds']:.0f} %)")
-    return (f"{r['seconds']:6.1f} s (fuse {r['fuse_seconds']:.1f} + PLY {r['write_seconds']:.1f}; CPU "
+    return (f"{r['seconds']:6.1f} s (views {r['fuse_seconds']:.1f} + PLY finish {r['write_seconds']:.2f}; CPU "
             f"{r['cpu_seconds'] / threads:.1f} s per thread), {r['points'] / 1e6:.1f} M points, peak "
             f"{r['peak_gb']:.2f} GB; bounds: memory {mem_s:.2f} s ({100 * mem_s / r['seconds']:.0f} % of the time), "
             f"FMA {fma_s:.2f} s ({100 * fma_s / r['seconds']:.0f} %){gather_note}; "
@@ -290,7 +291,7 @@ def main() -> int:
         copy_bw, fmas = copy_bandwidth(), fma_rate(args.threads)
         gather = gather_seconds_per_check(root, args.threads)
         gather_note = "" if gather is None else f"; bilinear samples alone {1e9 * gather:.2f} ns per check"
-        print(f"machine: numpy copy {copy_bw / 1e9:.1f} GB/s; torch.mm float64 {fmas / 1e9:.1f} G FMA/s "
+        print(f"machine: numpy copy {copy_bw / 1e9:.1f} GB/s; torch.mm float32 {fmas / 1e9:.1f} G FMA/s "
               f"({args.threads} threads){gather_note}")
         for mode in args.modes:
             runs: dict[str, list] = {"ours": [], "anchor": []}
@@ -307,15 +308,15 @@ def main() -> int:
             print(f"{'':8s} {verdict}; peak {r['peak_gb'] / TARGET_GB:.2f}x of {TARGET_GB:.0f} GB: "
                   f"{'met' if r['peak_gb'] <= TARGET_GB else 'MISSED'}{t_note}")
             if gather is not None:
-                floor = gather * r["checks"] + r["write_seconds"]
-                print(f"{'':8s} floor: the samples alone + the PLY at disk speed = {floor:.1f} s "
+                floor = gather * r["checks"]
+                print(f"{'':8s} floor: the bilinear samples alone = {floor:.1f} s "
                       f"({floor / target:.2f}x of the target)" if target else "")
             if runs["anchor"]:
                 a = _median(runs["anchor"])
                 print(f"{'':8s} anchor {a['backend']}: {_line(a, copy_bw, fmas, args.threads, gather)}")
                 print(f"{'':8s} ours / anchor: {r['seconds'] / a['seconds']:.2f} (fuse "
                       f"{r['fuse_seconds'] / a['fuse_seconds']:.2f}); points differ by "
-                      f"{100 * abs(r['points'] - a['points']) / a['points']:.3f} % (float64 vs float32 checks)")
+                      f"{100 * abs(r['points'] - a['points']) / a['points']:.3f} %")
         if args.ply:
             ours, raw = ply_speed(base, PLY_POINTS)
             print(f"PLY      {PLY_POINTS / 1e6:.0f} M points ({15 * PLY_POINTS / 1e9:.2f} GB): {ours:.2f} s, "
