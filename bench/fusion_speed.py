@@ -130,7 +130,23 @@ def run_one(root: Path, mode: str, threads: int, device: str, backend: str) -> d
     os.remove(root / f"{mode}.ply")
     return dict(mode=mode, backend=backend, seconds=end - start, fuse_seconds=fused - start,
                 write_seconds=end - fused, cpu_seconds=usage.ru_utime + usage.ru_stime - cpu_at_start,
-                points=len(result), peak_gb=usage.ru_maxrss / 2**20, t=result.t, checks=checks, bytes=moved)
+                points=len(result), peak_gb=_peak_gib(usage), t=result.t, checks=checks, bytes=moved)
+
+
+def _peak_gib(usage) -> float:
+    """This process's peak resident memory in GiB: VmHWM, the high-water mark of its own address space.
+
+    Not ``ru_maxrss`` alone: Linux carries it across fork and exec, so a child of a parent holding
+    1.4 GB reports at least 1.4 GB whatever it used itself.
+    """
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 2**20
+    except OSError:
+        pass
+    return usage.ru_maxrss / 2**20
 
 
 def _median_seconds(fn, runs: int = 5) -> float:

@@ -161,18 +161,52 @@ class _Reader:
         return item
 
 
-def _ahead(reader: _Reader, count: int):
-    """Yield ``reader(i)`` for i < count, each next one read while the caller works on the current one."""
+def _ahead(reader: _Reader, count: int, meanwhile: Callable[[], None] = lambda: None):
+    """Yield ``reader(i)`` for i < count, each next one read while the caller works on the current one;
+    ``meanwhile()`` runs while the first one is read."""
     if count == 0:
         return
     with concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="fusion-read") as executor:
         pending = executor.submit(reader, 0)
+        meanwhile()
         for i in range(count):
             item = pending.result()
             if i + 1 < count:
                 # While the kernels read this item's slots, the reader replaces only other views'.
                 pending = executor.submit(reader, i + 1, frozenset((item["ref"], *item["srcs"])))
             yield item
+
+
+def _load_kernels(dtype: np.dtype) -> None:
+    """Load the compiled kernels for ``dtype`` (a call on a 1 x 1 view): 0.6-0.8 s from numba's cache on
+    the 2-core machine, done while the first view is read instead of after."""
+    from mocha_mvs.fusion import kernels
+    from mocha_mvs.io.ply import point_buffer
+
+    _follow_torch_threads()
+    pool = np.zeros((1, 3, 3), dtype=np.float32)
+    out_pass, out_value, row_counts = np.zeros((1, 1), np.uint8), np.zeros((1, 1)), np.zeros(1, np.int64)
+    matrices = np.zeros((1, 3, 4), dtype=dtype)
+    for mode in (kernels.MODE_NORMAL, kernels.MODE_DYNAMIC):
+        kernels.check_reference(pool, 0, out_pass.view(bool), False, np.zeros(1, np.int64), matrices, matrices,
+                                mode=mode, pixel=0.0, rel=0.0, min_views=1, scale_px=0.0, scale_rel=0.0,
+                                level_lo=DYNAMIC_LEVELS[0], level_hi=DYNAMIC_LEVELS[-1], out_pass=out_pass,
+                                out_value=out_value, row_counts=row_counts,
+                                work=kernels.workspace(1, 1, 1, len(DYNAMIC_LEVELS), False, dtype), threads=1)
+    records = point_buffer(1)
+    kernels.emit_points(out_pass, out_value, row_counts, np.eye(3), np.eye(4), np.zeros((1, 1, 3), np.uint8), 0,
+                        records["xyz"], records["rgb"], np.empty(0, dtype=np.int32), False)
+
+
+def _prepare(inputs: FusionInputs, config: FusionConfig, t: float | None, dtype: np.dtype, *,
+             strictness: bool = False) -> dict:
+    """What the loop over the views needs that imports numba (kernels, mode arguments, workspace): made
+    while the reader reads the first view (numba's import and cache load take ~1 s)."""
+    from mocha_mvs.fusion import kernels
+
+    _load_kernels(dtype)
+    return dict(kernels=kernels, mode_args=_mode_arguments(config, t),
+                work=_workspace(inputs, strictness=strictness, dtype=dtype))
 
 
 def _outputs(inputs: FusionInputs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -212,14 +246,13 @@ def _check(item: dict, pool: DepthPool, mode_args: dict, out_pass, out_value, ro
 def view_strictness(inputs: FusionInputs, pool: DepthPool, *, dtype: np.dtype) -> list[tuple[np.ndarray, int]]:
     """Per reference view, (q of its checked pixels, its pixel count), as the torch path's ``_igev_t`` uses;
     checked in ``dtype`` (float32 or float64)."""
-    _follow_torch_threads()
     out_pass, out_value, row_counts = _outputs(inputs)
-    mode_args = _mode_arguments(FusionConfig(mode="igev"), None)
     reader = _Reader(inputs, pool, confidence_thresh=None, images=False, dtype=dtype)
-    work = _workspace(inputs, strictness=True, dtype=dtype)
+    ready = {}
     strictness = []
-    for item in _ahead(reader, len(inputs.pairs)):
-        _check(item, pool, mode_args, out_pass, out_value, row_counts, work)
+    for item in _ahead(reader, len(inputs.pairs), lambda: ready.update(_prepare(inputs, FusionConfig(mode="igev"),
+                                                                                None, dtype, strictness=True))):
+        _check(item, pool, ready["mode_args"], out_pass, out_value, row_counts, ready["work"])
         strictness.append((out_value[out_pass.view(bool)], out_pass.size))
     return strictness
 
@@ -231,24 +264,21 @@ def fuse_views(inputs: FusionInputs, config: FusionConfig, t: float | None, pool
 
     ``record(ref, srcs, n_valid, n_checked, points)`` is called for each view, in pair.txt order.
     """
-    from mocha_mvs.fusion import kernels
-
-    _follow_torch_threads()
     out_pass, out_value, row_counts = _outputs(inputs)
-    mode_args = _mode_arguments(config, t)
     thresh = config.conf_thresh if (config.uses_confidence and inputs.use_confidence) else None
     reader = _Reader(inputs, pool, confidence_thresh=thresh, images=True, dtype=dtype)
     no_pixels = np.empty(0, dtype=np.int32)
-    work = _workspace(inputs, strictness=False, dtype=dtype)
+    ready = {}
     n = 0
-    for item in _ahead(reader, len(inputs.pairs)):
-        n_valid, n_checked = _check(item, pool, mode_args, out_pass, out_value, row_counts, work)
+    for item in _ahead(reader, len(inputs.pairs), lambda: ready.update(_prepare(inputs, config, t, dtype))):
+        n_valid, n_checked = _check(item, pool, ready["mode_args"], out_pass, out_value, row_counts, ready["work"])
         m = int(row_counts.sum()) if item["srcs"] else 0
         if m:
             world_T_cam = np.linalg.inv(np.asarray(item["cam_T_world"], dtype=np.float64))
             xyz, rgb, pixels = sink.reserve(m)
-            kernels.emit_points(out_pass, out_value, row_counts, np.linalg.inv(item["K"]), world_T_cam, item["image"],
-                                0, xyz, rgb, no_pixels if pixels is None else pixels, pixels is not None)
+            ready["kernels"].emit_points(out_pass, out_value, row_counts, np.linalg.inv(item["K"]), world_T_cam,
+                                         item["image"], 0, xyz, rgb, no_pixels if pixels is None else pixels,
+                                         pixels is not None)
             sink.commit(m)
         record(item["ref"], item["srcs"], n_valid, n_checked, m)
         n += m
