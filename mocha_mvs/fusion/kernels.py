@@ -26,8 +26,9 @@ coordinates (no ``grid_sample`` normalisation): ``fwd`` maps ``d (x, y, 1)`` of 
 
 This module imports numba at the top; :mod:`mocha_mvs.fusion.cpu_path` imports it only when the numba
 backend is used. ``cache=True`` keeps the compiled code on disk beside this file (or in numba's user
-cache), so only the first run after an install pays the compilation: 18 s on the 2-core machine
-(check_reference 15.4 s, emit_points 2.5 s, in a fresh clone), then ~1 s to load it per process.
+cache), so only the first run after an install pays the compilation, once per working dtype: ~23 s
+on the 2-core machine (``mocha demo``'s fuse stage took 24.9 s in a fresh clone, ~1-2 s once cached),
+then 0.6-0.8 s to load it per process, which :mod:`~mocha_mvs.fusion.cpu_path` overlaps with reading.
 """
 
 from __future__ import annotations
