@@ -2,13 +2,14 @@
 
 Per reference view, one call of :func:`mocha_mvs.fusion.kernels.check_reference` checks every pixel
 against every source, and one call of :func:`~mocha_mvs.fusion.kernels.emit_points` writes the
-survivors into the PLY vertex buffer. Depth maps live in one V x H x W float32 pool (least recently
-used slot replaced first, within the inputs' ``cache_bytes``), so a source is read and validated once
-per scan while it stays in the pool, and the kernels index it without a copy.
+survivors into the PLY records the sink hands out (:mod:`mocha_mvs.fusion.sink`). Depth maps live in
+one V x H x W float32 pool (least recently used slot replaced first, within the inputs'
+``cache_bytes``), so a source is read and validated once per scan while it stays in the pool, and the
+kernels index it without a copy.
 
 The next reference view's depth maps, confidence and image are read in a background thread while the
 kernels run (they release the GIL): reading is memory-bound and sleeps on the disk, the checks are
-compute-bound.
+compute-bound. While the first view is read, numba is imported and the kernels loaded (:func:`_prepare`).
 
 The torch path (``consistency.py``) is the fallback where numba is not installed, and the path on
 CUDA; the tests hold both to ``reference.py``.
@@ -194,7 +195,7 @@ def _load_kernels(dtype: np.dtype) -> None:
                                 out_value=out_value, row_counts=row_counts,
                                 work=kernels.workspace(1, 1, 1, len(DYNAMIC_LEVELS), False, dtype), threads=1)
     records = point_buffer(1)
-    kernels.emit_points(out_pass, out_value, row_counts, np.eye(3), np.eye(4), np.zeros((1, 1, 3), np.uint8), 0,
+    kernels.emit_points(out_pass, out_value, row_counts, np.eye(3), np.eye(4), np.zeros((1, 1, 3), np.uint8),
                         records["xyz"], records["rgb"], np.empty(0, dtype=np.int32), False)
 
 
@@ -248,10 +249,13 @@ def view_strictness(inputs: FusionInputs, pool: DepthPool, *, dtype: np.dtype) -
     checked in ``dtype`` (float32 or float64)."""
     out_pass, out_value, row_counts = _outputs(inputs)
     reader = _Reader(inputs, pool, confidence_thresh=None, images=False, dtype=dtype)
-    ready = {}
+    ready = {}  # filled by _prepare while the first view is read
+
+    def prepare() -> None:
+        ready.update(_prepare(inputs, FusionConfig(mode="igev"), None, dtype, strictness=True))
+
     strictness = []
-    for item in _ahead(reader, len(inputs.pairs), lambda: ready.update(_prepare(inputs, FusionConfig(mode="igev"),
-                                                                                None, dtype, strictness=True))):
+    for item in _ahead(reader, len(inputs.pairs), prepare):
         _check(item, pool, ready["mode_args"], out_pass, out_value, row_counts, ready["work"])
         strictness.append((out_value[out_pass.view(bool)], out_pass.size))
     return strictness
@@ -268,7 +272,7 @@ def fuse_views(inputs: FusionInputs, config: FusionConfig, t: float | None, pool
     thresh = config.conf_thresh if (config.uses_confidence and inputs.use_confidence) else None
     reader = _Reader(inputs, pool, confidence_thresh=thresh, images=True, dtype=dtype)
     no_pixels = np.empty(0, dtype=np.int32)
-    ready = {}
+    ready = {}  # filled by _prepare while the first view is read
     n = 0
     for item in _ahead(reader, len(inputs.pairs), lambda: ready.update(_prepare(inputs, config, t, dtype))):
         n_valid, n_checked = _check(item, pool, ready["mode_args"], out_pass, out_value, row_counts, ready["work"])
@@ -277,7 +281,7 @@ def fuse_views(inputs: FusionInputs, config: FusionConfig, t: float | None, pool
             world_T_cam = np.linalg.inv(np.asarray(item["cam_T_world"], dtype=np.float64))
             xyz, rgb, pixels = sink.reserve(m)
             ready["kernels"].emit_points(out_pass, out_value, row_counts, np.linalg.inv(item["K"]), world_T_cam,
-                                         item["image"], 0, xyz, rgb, no_pixels if pixels is None else pixels,
+                                         item["image"], xyz, rgb, no_pixels if pixels is None else pixels,
                                          pixels is not None)
             sink.commit(m)
         record(item["ref"], item["srcs"], n_valid, n_checked, m)

@@ -349,8 +349,8 @@ def workspace(height: int, width: int, n_src: int, n_levels: int, strictness: bo
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
-def emit_points(out_pass, out_depth, row_counts, K_inv, world_T_cam, image, start, xyz, rgb, pixels, keep_pixels):
-    """Write the passing pixels of one view as world points, row-major, from index ``start`` on.
+def emit_points(out_pass, out_depth, row_counts, K_inv, world_T_cam, image, xyz, rgb, pixels, keep_pixels):
+    """Write the passing pixels of one view as world points, row-major, from index 0 on.
 
     Args:
         out_pass, out_depth, row_counts: from :func:`check_reference`.
@@ -363,7 +363,7 @@ def emit_points(out_pass, out_depth, row_counts, K_inv, world_T_cam, image, star
     """
     height, width = out_pass.shape
     offsets = np.empty(height + 1, dtype=np.int64)
-    offsets[0] = start
+    offsets[0] = 0
     for y in range(height):
         offsets[y + 1] = offsets[y] + row_counts[y]
     for y in prange(height):
@@ -382,4 +382,4 @@ def emit_points(out_pass, out_depth, row_counts, K_inv, world_T_cam, image, star
             if keep_pixels:
                 pixels[k] = y * width + x
             k += 1
-    return offsets[height] - start
+    return offsets[height]

@@ -43,7 +43,6 @@ class PlySink:
         self._buffers = [point_buffer(most), point_buffer(most)]
         self._pending = [None, None]
         self._turn = 0
-        self.count = 0
 
     def reserve(self, m: int) -> tuple[np.ndarray, np.ndarray, None]:
         if m > len(self._buffers[self._turn]):
@@ -56,4 +55,3 @@ class PlySink:
     def commit(self, m: int) -> None:
         self._pending[self._turn] = self.stream.write(self._buffers[self._turn][:m])
         self._turn = 1 - self._turn
-        self.count += m
