@@ -160,23 +160,27 @@ def write_points(path: str | os.PathLike, vertex: np.ndarray) -> None:
         f.write(memoryview(data.view(np.uint8)))
 
 
+# fdatasync is POSIX but missing on macOS and Windows, where fsync does the same job here.
+_datasync = getattr(os, "fdatasync", os.fsync)
+
+
 class PointStream:
     """A binary PLY written while its records are still being made, atomically.
 
     :meth:`write` hands a block of records to a writer thread and returns at once; the block must not
     change until the returned future is done. The header reserves room for any vertex count (a
-    padding comment) and is rewritten with the real count at :meth:`close`, which then syncs the file
-    to disk and renames it into place. The writer syncs every ``sync_bytes`` too, so that the disk
-    writes while the caller computes instead of all at the end. Use it as a context manager: an
-    exception inside the block removes the partial file, and nothing appears under ``path``.
+    padding comment) and is rewritten with the real count when the ``with`` block ends, which then
+    syncs the file to disk and renames it into place. The writer syncs every ``sync_bytes`` too, so
+    that the disk writes while the caller computes instead of all at the end. An exception inside the
+    block, or a failed write, removes the partial file: nothing appears under ``path``.
     """
 
-    # The longest header of these records with a 20-digit count, plus a margin for the comment.
-    _COUNT_DIGITS = 20
+    _COUNT_DIGITS = 20  # the header is sized for a count of this many digits
 
     def __init__(self, path: str | os.PathLike, records: np.dtype, *, sync_bytes: int = 64 << 20):
         self.path = os.fspath(path)
         self._example = np.empty(0, dtype=records)
+        # + 32: room for the padding comment's own words.
         self._header_bytes = len(_header(self._example, 10**self._COUNT_DIGITS - 1, self.path)) + 32
         self._sync_bytes = sync_bytes
         self._count = 0
@@ -208,7 +212,7 @@ class PointStream:
         self._unsynced += records.nbytes
         if self._unsynced >= self._sync_bytes:
             self._file.flush()
-            os.fdatasync(self._file.fileno())
+            _datasync(self._file.fileno())
             self._unsynced = 0
 
     def __len__(self) -> int:
