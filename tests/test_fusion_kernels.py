@@ -145,7 +145,7 @@ def test_check_kernel_follows_the_literal_rules(copies, width):
     expect = {kernels.MODE_DYNAMIC: dynamic, kernels.MODE_NORMAL: normal}
     for mode in (kernels.MODE_DYNAMIC, kernels.MODE_NORMAL):
         out_pass, out_value, row_counts = np.empty((h, w), np.uint8), np.empty((h, w)), np.empty(h, np.int64)
-        work = kernels.workspace(h, w, copies, len(DYNAMIC_LEVELS), False)
+        work = kernels.workspace(h, w, copies, False)
         kernels.check_reference(pool, 0, out_pass.view(bool), False, np.ones(copies, np.int64),
                                 np.repeat(fwd, copies, 0), np.repeat(back, copies, 0), mode=mode, pixel=pixel,
                                 rel=rel_thresh, min_views=min_views, scale_px=scale_px, scale_rel=scale_rel,

@@ -188,12 +188,12 @@ def _load_kernels(dtype: np.dtype) -> None:
     pool = np.zeros((1, 3, 3), dtype=np.float32)
     out_pass, out_value, row_counts = np.zeros((1, 1), np.uint8), np.zeros((1, 1)), np.zeros(1, np.int64)
     matrices = np.zeros((1, 3, 4), dtype=dtype)
-    for mode in (kernels.MODE_NORMAL, kernels.MODE_DYNAMIC):
-        kernels.check_reference(pool, 0, out_pass.view(bool), False, np.zeros(1, np.int64), matrices, matrices,
-                                mode=mode, pixel=0.0, rel=0.0, min_views=1, scale_px=0.0, scale_rel=0.0,
-                                level_lo=DYNAMIC_LEVELS[0], level_hi=DYNAMIC_LEVELS[-1], out_pass=out_pass,
-                                out_value=out_value, row_counts=row_counts,
-                                work=kernels.workspace(1, 1, 1, len(DYNAMIC_LEVELS), False, dtype), threads=1)
+    # The mode is an argument, not a type: one call loads the code of every mode.
+    kernels.check_reference(pool, 0, out_pass.view(bool), False, np.zeros(1, np.int64), matrices, matrices,
+                            mode=kernels.MODE_NORMAL, pixel=0.0, rel=0.0, min_views=1, scale_px=0.0, scale_rel=0.0,
+                            level_lo=DYNAMIC_LEVELS[0], level_hi=DYNAMIC_LEVELS[-1], out_pass=out_pass,
+                            out_value=out_value, row_counts=row_counts, work=kernels.workspace(1, 1, 1, False, dtype),
+                            threads=1)
     records = point_buffer(1)
     kernels.emit_points(out_pass, out_value, row_counts, np.eye(3), np.eye(4), np.zeros((1, 1, 3), np.uint8),
                         records["xyz"], records["rgb"], np.empty(0, dtype=np.int32), False)
@@ -221,7 +221,7 @@ def _workspace(inputs: FusionInputs, strictness: bool, dtype: np.dtype) -> tuple
 
     h, w = inputs.size
     most = max((len(s) for _, s in inputs.pairs), default=1)
-    return kernels.workspace(h, w, max(most, 1), len(DYNAMIC_LEVELS), strictness, dtype)
+    return kernels.workspace(h, w, max(most, 1), strictness, dtype)
 
 
 def _check(item: dict, pool: DepthPool, mode_args: dict, out_pass, out_value, row_counts, work) -> tuple[int, int]:

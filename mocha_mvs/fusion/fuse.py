@@ -50,7 +50,7 @@ from mocha_mvs.fusion.consistency import (
 )
 from mocha_mvs.fusion.inputs import FusionInputs, open_inputs
 from mocha_mvs.fusion.sink import MemorySink, PlySink
-from mocha_mvs.io.ply import PointStream, point_buffer, write_ply, write_points
+from mocha_mvs.io.ply import POINT_RECORD, PointStream, write_ply, write_points
 
 __all__ = ["FusionResult", "ViewStats", "FusedPly", "DeviceSettings", "fuse_scan", "fuse_to_ply", "write_cloud",
            "official_name", "console_log", "device_settings", "upload", "DEFAULT_CHUNK", "CUDA_CHUNK",
@@ -380,7 +380,7 @@ def fuse_scan(inputs: FusionInputs, config: FusionConfig, *, device: str | torch
         return t, n
 
     if out is not None:
-        with PointStream(out, point_buffer(0).dtype) as stream:
+        with PointStream(out, POINT_RECORD) as stream:
             t, n = fuse(PlySink(stream, inputs.size[0] * inputs.size[1]))
             finished = time.perf_counter()
         return FusionResult(xyz=None, rgb=None, stats=stats, t=t, path=os.fspath(out),

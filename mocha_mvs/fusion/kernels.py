@@ -336,7 +336,7 @@ def check_reference(depth, ref_slot, keep, use_keep, slots, fwd, back, mode, pix
     return valid_rows.sum(), checked_rows.sum()
 
 
-def workspace(height: int, width: int, n_src: int, n_levels: int, strictness: bool, dtype=np.float64) -> tuple:
+def workspace(height: int, width: int, n_src: int, strictness: bool, dtype=np.float64) -> tuple:
     """The per-pixel state of :func:`check_reference`, allocated once per scan and reused per view.
 
     (masked reference depth H x W float32, consistent count H x W int32, depth sum H x W ``dtype`` (the

@@ -21,7 +21,7 @@ import plyfile
 from mocha_mvs.errors import MochaFormatError, MochaInputError
 from mocha_mvs.io.atomic import atomic_open
 
-__all__ = ["PointCloud", "read_ply", "write_ply", "point_buffer", "write_points", "PointStream"]
+__all__ = ["PointCloud", "read_ply", "write_ply", "POINT_RECORD", "point_buffer", "write_points", "PointStream"]
 
 
 @dataclass
@@ -100,13 +100,17 @@ def read_ply(path: str | os.PathLike) -> PointCloud:
 _PLY_TYPES = {np.dtype("<f4"): "float", np.dtype("u1"): "uchar", np.dtype("<f8"): "double", np.dtype("<i4"): "int"}
 
 
+# A coloured PLY vertex: 15 packed bytes, fields ``xyz`` (3 float32) and ``rgb`` (3 uint8).
+POINT_RECORD = np.dtype([("xyz", "<f4", (3,)), ("rgb", "u1", (3,))])
+
+
 def point_buffer(n: int) -> np.ndarray:
-    """n packed 15-byte records, fields ``xyz`` (3 float32) and ``rgb`` (3 uint8): a coloured PLY vertex.
+    """n :data:`POINT_RECORD` records.
 
     ``buffer["xyz"]`` and ``buffer["rgb"]`` are N x 3 views to fill; :func:`write_points` writes the
     records as they are. ``np.empty``: pages become resident only where written.
     """
-    return np.empty(n, dtype=np.dtype([("xyz", "<f4", (3,)), ("rgb", "u1", (3,))]))
+    return np.empty(n, dtype=POINT_RECORD)
 
 
 def _properties(vertex: np.ndarray, path: str) -> list[tuple[str, np.dtype]]:
