@@ -14,7 +14,45 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-__all__ = ["make_activation", "make_norm", "ConvNormAct", "Conv2x", "FeatureAtt"]
+from mocha_core.precision import autocast_off, promote_half
+
+__all__ = ["make_activation", "make_norm", "Conv3d", "ConvTranspose3d", "ConvNormAct", "Conv2x", "FeatureAtt"]
+
+
+def _cpu_autocast(x: torch.Tensor) -> bool:
+    return x.device.type == "cpu" and torch.is_autocast_enabled("cpu")
+
+
+class Conv3d(nn.Conv3d):
+    """``nn.Conv3d`` (same parameters and state-dict keys) that runs in float32 under CPU autocast.
+
+    oneDNN's bfloat16 Conv3d on CPUs with AVX512_BF16 (torch 2.13.0+cpu) returns a non-finite weight
+    gradient in most calls and has corrupted the heap (``../shared/repro/bf16_conv3d_grad.py``); which
+    kernel runs depends on the CPU, so no lower-precision 3-D convolution runs on the CPU at all: its
+    input is promoted and autocast is off inside, so forward and backward are the float32 kernels.
+    CUDA autocast is untouched (cuDNN's float16/bfloat16 convolutions).
+
+    Example:
+        >>> with torch.autocast("cpu", dtype=torch.bfloat16):
+        ...     Conv3d(2, 3, 3, padding=1)(torch.zeros(1, 2, 4, 4, 4)).dtype
+        torch.float32
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if _cpu_autocast(x):
+            with autocast_off("cpu"):
+                return super().forward(promote_half(x))
+        return super().forward(x)
+
+
+class ConvTranspose3d(nn.ConvTranspose3d):
+    """``nn.ConvTranspose3d`` that runs in float32 under CPU autocast, for the reason of :class:`Conv3d`."""
+
+    def forward(self, x: torch.Tensor, output_size: list[int] | None = None) -> torch.Tensor:
+        if _cpu_autocast(x):
+            with autocast_off("cpu"):
+                return super().forward(promote_half(x), output_size)
+        return super().forward(x, output_size)
 
 
 def make_activation(act: str | None, negative_slope: float = 0.01) -> nn.Module:
@@ -65,7 +103,7 @@ class ConvNormAct(nn.Module):
         if dim == 2:
             cls = nn.ConvTranspose2d if transposed else nn.Conv2d
         elif dim == 3:
-            cls = nn.ConvTranspose3d if transposed else nn.Conv3d
+            cls = ConvTranspose3d if transposed else Conv3d
         else:
             raise ValueError(f"dim must be 2 or 3, got {dim}")
         use_bias = (norm is None or norm == "none") if bias is None else bias

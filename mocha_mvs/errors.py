@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["MochaError", "MochaFormatError", "MochaInputError"]
+__all__ = ["MochaError", "MochaFormatError", "MochaInputError", "MochaTrainingError"]
 
 
 class MochaError(Exception):
-    """Base class of all errors caused by bad user input."""
+    """Base class of all errors caused by bad user input (a file, a setting, a training recipe)."""
 
 
 class MochaFormatError(MochaError):
@@ -33,3 +33,9 @@ class MochaFormatError(MochaError):
 
 class MochaInputError(MochaError):
     """A missing file or folder, or inputs that are inconsistent with each other."""
+
+
+class MochaTrainingError(MochaError):
+    """A training run that cannot go on, e.g. ``max_consecutive_skips`` steps in a row with non-finite
+    gradients: a recipe (learning rate, precision, data) that diverges, reported in one line that names
+    the step and the first parameter at fault."""

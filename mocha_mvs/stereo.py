@@ -23,7 +23,7 @@ import torch.nn.functional as F
 from mocha_core.batchnorm import freeze_batchnorm
 from mocha_core.extractor import ContextNetwork, in_stem
 from mocha_core.hourglass import Hourglass3D
-from mocha_core.layers import ConvNormAct, FeatureAtt
+from mocha_core.layers import Conv3d, ConvNormAct, FeatureAtt
 from mocha_core.lookup import CombinedGeoEncodingVolume
 from mocha_core.motif import MotifChannelAttention
 from mocha_core.precision import float32_math, promote_half
@@ -143,7 +143,7 @@ class MochaStereo(nn.Module):
         self.mccv = MotifChannelAttention({"8x": c8, "16x": c16}, variant=cfg.mca_variant, windows=cfg.mca_windows)
         self.cost_agg = Hourglass3D(in_channels=cfg.gwc_groups, guide_channels=(c8, c16, c32),
                                     out_channels=cfg.gwc_groups)
-        self.classifier = nn.Conv3d(cfg.gwc_groups, 1, 3, 1, 1, bias=False)
+        self.classifier = Conv3d(cfg.gwc_groups, 1, 3, 1, 1, bias=False)
         # Training-only upsampler of the initial disparity (spx_4 -> spx_2 -> spx upstream).
         self.spx_4 = in_stem(cat4, 24, stride=1)
         self.init_upsampler = ContextUpsampler(mask_channels=24, stem_channels=cfg.stem2_channels, norm="instance")

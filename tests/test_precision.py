@@ -243,3 +243,50 @@ def test_one_training_step_under_autocast(head, dtype, mvs_batch, stereo_batch, 
     rel = abs(loss - ref_loss) / ref_loss
     print(f"\n{head} training step {dtype}: loss {loss:.6f} vs fp32 {ref_loss:.6f} (relative {rel:.2e})")
     assert rel <= TRAIN_LOSS_REL[head, dtype]
+
+
+# ---------------------------------------------------------------- 3-D convolutions under CPU autocast
+@pytest.mark.parametrize("cls", ["Conv3d", "ConvTranspose3d"])
+def test_3d_convolutions_run_the_float32_kernels_under_cpu_autocast(cls):
+    # Issue 25: oneDNN's bf16 Conv3d weight gradient was non-finite in 31 of 40 trials on an AVX512_BF16
+    # CPU (../shared/repro/bf16_conv3d_grad.py, whose shapes these are). Under CPU autocast ours run the
+    # float32 kernels, forward and backward, so they must equal a plain float32 layer bit for bit on
+    # any CPU, and then every trial is finite wherever float32 is.
+    from mocha_core import layers
+
+    torch.manual_seed(0)
+    ours = getattr(layers, cls)(8, 16, 3, padding=1, bias=False)
+    plain = getattr(torch.nn, cls)(8, 16, 3, padding=1, bias=False)
+    plain.load_state_dict(ours.state_dict())
+    for trial in range(40):
+        x = torch.randn(2, 8, 2, 8, 8, generator=torch.Generator().manual_seed(trial))
+        xa, xb = x.clone().requires_grad_(), x.clone().requires_grad_()
+        ours.weight.grad = plain.weight.grad = None
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            y = ours(xa.bfloat16())  # the input a preceding bf16 layer would hand it
+        assert y.dtype == torch.float32
+        y.square().mean().backward()
+        ref = plain(xb.bfloat16().float())
+        ref.square().mean().backward()
+        assert torch.equal(y, ref) and torch.equal(ours.weight.grad, plain.weight.grad), trial
+        assert torch.isfinite(ours.weight.grad).all() and torch.isfinite(xa.grad).all(), trial
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=False):
+        assert ours(x).dtype == torch.float32  # no autocast: the layer is nn's
+
+
+@pytest.mark.parametrize("head", ["stereo", "mvs"])
+def test_no_plain_3d_convolution_in_either_head(head):
+    # A plain nn.Conv3d would run oneDNN's bf16 kernels under CPU autocast.
+    from mocha_mvs.config import load_config
+    from mocha_mvs.mvs import MochaMVS, MVSConfig
+    from mocha_mvs.stereo import MochaStereo, StereoConfig
+
+    repo = Path(__file__).resolve().parents[1]
+    model_cls, cfg_cls = (MochaStereo, StereoConfig) if head == "stereo" else (MochaMVS, MVSConfig)
+    for name in ("tiny_cpu", "official_v1_1" if head == "stereo" else "mocha_mvs"):
+        extra = {"remp": True} if head == "mvs" else {}
+        model = model_cls(load_config(cfg_cls, repo / "configs" / head / f"{name}.yaml", [f"{k}={v}" for k, v in
+                                                                                         extra.items()]))
+        convs = [m for m in model.modules() if isinstance(m, (torch.nn.Conv3d, torch.nn.ConvTranspose3d))]
+        assert len(convs) > 10, name
+        assert [type(m).__module__ for m in convs] == ["mocha_core.layers"] * len(convs), name

@@ -80,7 +80,13 @@ def test_umeyama_recovers_a_similarity_and_rig_errors_are_zero_for_it():
     # A rig in another frame and unit: X_other = s R X_dtu + t.
     est = np.array([apply_similarity_to_cam_T_world(T, s, R, t) for T in ref])
     err = rig_errors(est, np.array(ref))
-    assert err.scale == pytest.approx(1 / s) and err.median_rotation_deg < 1e-6 and err.median_centre < 1e-6
+    # The bounds from float64's rounding (eps 2.2e-16), not from a run: the centres (|c| <= 650 mm) carry
+    # ~eps |c| = 1.4e-13 mm each, and Umeyama's rotation moves by that over the rig's smallest spread
+    # (80 mm): ~1.8e-15 rad = 1e-13 degrees, ~1.5e-13 mm at the cameras. Bounds of 100x that hold on
+    # any CPU's order of summation (measured: 6e-15 degrees, 1.2e-13 mm). With arccos alone the angle
+    # had a floor of sqrt(2 eps) = 1.2e-6 degrees (mocha_mvs.evaluation.alignment.rotation_angle).
+    assert err.scale == pytest.approx(1 / s, rel=1e-13)
+    assert err.rotation_deg.max() < 1e-11 and err.centre.max() < 1e-11
     assert 500 < err.rig_radius < 800  # mm: the DTU cameras sit ~0.6 m from the object
     c = -np.einsum("vji,vj->vi", est[:, :3, :3], est[:, :3, 3])
     c_ref = -np.einsum("vji,vj->vi", np.array(ref)[:, :3, :3], np.array(ref)[:, :3, 3])

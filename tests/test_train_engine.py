@@ -359,3 +359,119 @@ def test_freeze_bn_auto_trains_batchnorm_from_scratch_and_freezes_it_from_weight
         assert bool((bn.running_mean != before).any()) is changes, mode
     with pytest.raises(ValueError, match="auto"):
         freeze_batchnorm(model, "auto")
+
+
+# ------------------------------------------------------------------------------- non-finite gradients
+def _inject_nan_grads(monkeypatch, at_steps: set[int]):
+    """From the next ``train`` call on, the gradient of the model's first parameter is NaN at the given
+    steps (1-based loss calls), while the loss stays finite: what oneDNN's broken bf16 Conv3d backward
+    did (issue 25)."""
+    from mocha_mvs.engine import trainer
+
+    make_task = trainer.make_task
+    calls = {"n": 0}
+
+    def patched(*args, **kwargs):
+        task = make_task(*args, **kwargs)
+        loss = task.loss
+
+        def poisoned(model, batch, device):
+            calls["n"] += 1
+            out = loss(model, batch, device)
+            if calls["n"] in at_steps:
+                import torch
+
+                p = next(model.parameters())
+                handle = None
+
+                def hook(g):
+                    handle.remove()
+                    return torch.full_like(g, float("nan"))
+
+                handle = p.register_hook(hook)
+            return out
+
+        task.loss = poisoned
+        return task
+
+    monkeypatch.setattr(trainer, "make_task", patched)
+    return calls
+
+
+def _weights(folder: Path) -> dict:
+    from mocha_mvs.checkpoints import read_checkpoint
+
+    return read_checkpoint(folder / "model.safetensors")[0]
+
+
+@pytest.mark.parametrize("precision", ["fp32", "mixed"])
+def test_a_nan_gradient_skips_its_step_and_the_run_finishes_with_finite_weights(synth_root, tmp_path, monkeypatch,
+                                                                                precision):
+    import torch
+
+    from mocha_mvs.engine.checkpoint import read_train_state
+    from mocha_mvs.engine.trainer import train
+
+    common = [*_short(synth_root, tmp_path / "clean", steps=4), "ckpt_every=1", "keep_last=4",
+              f"precision={precision}"]
+    clean = tmp_path / "clean"
+    train(STEREO, common)
+    poisoned = tmp_path / "poisoned"
+    _inject_nan_grads(monkeypatch, {2})
+    train(STEREO, [*common, f"out_dir={poisoned}"])
+
+    recs = {r["step"]: r for r in _records(poisoned) if "loss" in r}
+    clean_recs = {r["step"]: r for r in _records(clean) if "loss" in r}
+    assert [recs[s]["skipped"] for s in (1, 2, 3, 4)] == [False, True, False, False]
+    assert [recs[s]["skipped_steps"] for s in (1, 2, 3, 4)] == [0, 1, 1, 1]
+    assert not any(r["skipped"] for r in clean_recs.values()) and clean_recs[4]["skipped_steps"] == 0
+    # Up to the poisoned step the two runs are one computation: the guard touches no finite step.
+    assert [recs[s]["loss"] for s in (1, 2)] == [clean_recs[s]["loss"] for s in (1, 2)]
+    assert np.isfinite(recs[2]["loss"]) and not np.isfinite(recs[2]["grad_norm"])
+    ckpt = poisoned / "checkpoints"
+    state2, _ = read_train_state(ckpt / "step_00000002")
+    state1, _ = read_train_state(ckpt / "step_00000001")
+    assert state2["skipped_steps"] == 1 and read_train_state(ckpt / "step_00000004")[0]["skipped_steps"] == 1
+    # The skipped step left the weights, BatchNorm statistics and AdamW's moments as step 1 did, bit for bit.
+    w1, w2, w4 = (_weights(ckpt / f"step_{s:08d}") for s in (1, 2, 4))
+    assert all(torch.equal(w1[k], w2[k]) for k in w1)
+    m1, m2 = state1["optimizer"]["state"], state2["optimizer"]["state"]
+    assert m1.keys() == m2.keys() and all(torch.equal(m1[i][k], m2[i][k]) for i in m1 for k in m1[i])
+    assert all(torch.isfinite(v).all() for v in w4.values() if v.is_floating_point())
+    assert any(not torch.equal(w2[k], w4[k]) for k in w2)  # and training went on after it
+
+
+def test_a_resumed_run_counts_the_skips_of_the_uninterrupted_one(synth_root, tmp_path, monkeypatch):
+    from mocha_mvs.engine.checkpoint import read_train_state
+    from mocha_mvs.engine.trainer import train
+
+    whole, resumed = tmp_path / "whole", tmp_path / "resumed"
+    common = [*_short(synth_root, whole, steps=4), "ckpt_every=1", "keep_last=4"]
+    calls = _inject_nan_grads(monkeypatch, {2, 3})
+    train(STEREO, common)
+    calls["n"] = 2  # the resumed run starts at step 3: its first loss call is step 3's
+    train(STEREO, [*common, f"out_dir={resumed}"], resume=str(whole / "checkpoints" / "step_00000002"))
+    a = {r["step"]: r for r in _records(whole) if "loss" in r}
+    b = {r["step"]: r for r in _records(resumed) if "loss" in r}
+    assert [a[s]["skipped_steps"] for s in (1, 2, 3, 4)] == [0, 1, 2, 2]
+    assert [b[s]["skipped_steps"] for s in (3, 4)] == [2, 2] and [b[s]["loss"] for s in (3, 4)] == \
+        [a[s]["loss"] for s in (3, 4)]
+    for run in (whole, resumed):
+        state, _ = read_train_state(run / "checkpoints" / "step_00000004")
+        assert state["skipped_steps"] == 2 and state["consecutive_skips"] == 0
+
+
+def test_consecutive_non_finite_steps_stop_the_run_with_one_line_naming_step_and_parameter(synth_root, tmp_path,
+                                                                                            monkeypatch, capsys):
+    from mocha_mvs.engine.trainer import prepare
+
+    out = tmp_path / "diverged"
+    _inject_nan_grads(monkeypatch, {2, 3, 4, 5})
+    first = next(iter(prepare(STEREO, [f"data.root={synth_root}"]).task.build_model().named_parameters()))[0]
+    rc = mocha(["train", "--config", STEREO, *_short(synth_root, out, steps=6), "max_consecutive_skips=3"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and "Traceback" not in err
+    assert "step 4: 3 consecutive steps skipped" in err and first in err
+    recs = [r for r in _records(out) if "loss" in r]
+    assert [r["step"] for r in recs] == [1, 2, 3]  # step 4 raised before it was logged
+    assert not (out / "checkpoints" / "step_00000004").exists()

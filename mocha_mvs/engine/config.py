@@ -73,8 +73,12 @@ class OptimConfig:
 class TrainConfig:
     """Everything a training run needs; see ``configs/mvs/dtu.yaml`` for the DTU recipe.
 
-    ``precision``: ``mixed`` = bf16 autocast on CPU, fp16 autocast with one persistent GradScaler on
-    CUDA; ``fp32`` = none. ``freeze_bn``: ``bn2d`` puts every BatchNorm2d in eval mode (upstream's
+    ``precision``: ``mixed`` = fp16 autocast with one persistent GradScaler on CUDA, bf16 autocast on
+    the CPU with the 3-D convolutions kept in float32 (``mocha_core.layers.Conv3d``: oneDNN's bf16
+    Conv3d backward is broken on some CPUs, docs/TRAINING.md); ``fp32`` = none. Whatever the
+    precision, a step whose gradients are not all finite is skipped (weights and optimizer moments
+    untouched, counted as ``skipped_steps``); ``max_consecutive_skips`` such steps in a row stop the
+    run with a one-line error. ``freeze_bn``: ``bn2d`` puts every BatchNorm2d in eval mode (upstream's
     ``freeze_bn``: the backbone and 2-D encoders keep their statistics), ``all`` also the 3-D ones
     (batch-size independent), ``none`` trains them all; ``auto`` (default) is ``bn2d`` when the run
     starts from weights (``init_checkpoint``) and ``none`` from scratch, and is resolved once, into the
@@ -104,6 +108,7 @@ class TrainConfig:
     loss_gamma: float = 0.9
     max_disp: float = 192.0
     precision: Literal["fp32", "mixed"] = "mixed"
+    max_consecutive_skips: int = 20
     freeze_bn: Literal["auto", "bn2d", "all", "none"] = "auto"
     sync_bn: bool = True
     seed: int = 0

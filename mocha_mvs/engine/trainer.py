@@ -12,8 +12,12 @@ anything is written; then train. Under DDP every rank does the same checks; only
 validates and writes.
 
 Outputs in ``out_dir``: ``config.yaml`` (the resolved config), ``metrics.jsonl`` (one line per step:
-``{"step", "loss", "lr", ...}``; validation lines carry ``"val"``), TensorBoard events in ``tb/``,
-and ``checkpoints/`` (``mocha_mvs.engine.checkpoint``).
+``{"step", "loss", "lr", "grad_norm", ..., "skipped", "skipped_steps", "step_s", "data_s"}``:
+``skipped`` whether the step's update was dropped for a non-finite gradient, ``skipped_steps`` the
+run's count so far, ``step_s`` the step's forward, backward and update, ``data_s`` the wait for its
+batch; validation lines carry ``"val"``), TensorBoard events in ``tb/``, and ``checkpoints/``
+(``mocha_mvs.engine.checkpoint``; the train state carries ``skipped_steps`` and the current run of
+consecutive skips, so a resumed run counts on as the uninterrupted one).
 """
 
 from __future__ import annotations
@@ -43,14 +47,15 @@ from mocha_mvs.engine.distributed import (
     wrap_model,
 )
 from mocha_mvs.engine.tasks import finite_or_none, make_task
-from mocha_mvs.errors import MochaFormatError, MochaInputError
+from mocha_mvs.errors import MochaFormatError, MochaInputError, MochaTrainingError
 
-__all__ = ["train", "prepare", "freeze_batchnorm", "resolve_freeze_bn", "validate_model", "in_item_order"]
+__all__ = ["train", "prepare", "freeze_batchnorm", "resolve_freeze_bn", "validate_model", "in_item_order",
+           "first_nonfinite_grad"]
 
 # Keys a resumed run may change; everything else must match the checkpoint (architecture, data, optimiser).
 RESUMABLE_OVERRIDES = ("steps", "out_dir", "ckpt_every", "keep_last", "val_every", "log_every", "image_every",
-                       "tensorboard", "progress", "threads", "device", "dist_timeout_min", "data.num_workers",
-                       "data.root", "data.val_root", "data.val_max_items")
+                       "tensorboard", "progress", "threads", "device", "dist_timeout_min", "max_consecutive_skips",
+                       "data.num_workers", "data.root", "data.val_root", "data.val_max_items")
 
 
 def resolve_freeze_bn(cfg: TrainConfig) -> str:
@@ -119,6 +124,8 @@ def prepare(config_path: str | None, overrides: list[str] | None = None, resume:
         model_cfg_path = resolve_model_config_path(cfg.model_config, config_path)
     if cfg.steps < 1 or cfg.batch_size < 1:
         raise MochaInputError(f"steps and batch_size must be >= 1, got {cfg.steps} and {cfg.batch_size}")
+    if cfg.max_consecutive_skips < 1:
+        raise MochaInputError(f"max_consecutive_skips must be >= 1, got {cfg.max_consecutive_skips}")
     if not cfg.dist_timeout_min > 0:
         raise MochaInputError(f"dist_timeout_min must be > 0 minutes, got {cfg.dist_timeout_min}")
     ctx = ctx or setup_distributed(cfg.device, timeout_min=cfg.dist_timeout_min)
@@ -287,6 +294,15 @@ class _NoMeta(torch.utils.data.Dataset):
         self.ds.set_epoch(epoch)
 
 
+def first_nonfinite_grad(model: torch.nn.Module) -> str | None:
+    """The name of the first parameter (in ``named_parameters`` order) whose gradient holds a NaN or an
+    infinity, or None. Only called once a step has been found non-finite, for the error message."""
+    for name, p in model.named_parameters():
+        if p.grad is not None and not bool(torch.isfinite(p.grad).all()):
+            return name.removeprefix("module.")  # DDP's wrapper prefix
+    return None
+
+
 def _pooled_mean_factor(n_valid: float, ctx: DistContext) -> float:
     """What turns this rank's loss into its share of the loss of the whole (all ranks') batch.
 
@@ -338,6 +354,7 @@ def _train(run: _Run) -> dict:
     model.to(ctx.device)
     ddp_model = wrap_model(model, ctx, cfg.sync_bn)
     params = [p for p in ddp_model.parameters() if p.requires_grad]
+    buffers = list(model.buffers())
     opt = torch.optim.AdamW(params, lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay, eps=cfg.optim.eps)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.optim.lr, total_steps=cfg.steps + cfg.optim.extra_steps,
                                                 pct_start=cfg.optim.pct_start, cycle_momentum=False,
@@ -346,6 +363,9 @@ def _train(run: _Run) -> dict:
     scaler = torch.amp.GradScaler("cuda", enabled=cfg.precision == "mixed" and ctx.device.type == "cuda")
     autocast = _autocast_factory(cfg, ctx.device)
     step, best = 0, None
+    skipped_steps = consecutive_skips = 0  # steps not applied for a non-finite gradient (the guard below)
+    # step_s in metrics.jsonl is the step's own time: on CUDA the queued kernels are waited for.
+    device_sync = (lambda: torch.cuda.synchronize(ctx.device)) if ctx.device.type == "cuda" else None
     if run.state is not None:
         s = run.state
         opt.load_state_dict(s["optimizer"])
@@ -354,6 +374,7 @@ def _train(run: _Run) -> dict:
             scaler.load_state_dict(s["scaler"])
         ck.set_rng_state(s["rng"])
         step, best = int(s["step"]), s.get("best")
+        skipped_steps, consecutive_skips = int(s.get("skipped_steps", 0)), int(s.get("consecutive_skips", 0))
 
     train_ds = _NoMeta(run.train_ds)
     sampler = ResumableDistributedSampler(train_ds, ctx, shuffle=True, seed=cfg.seed)
@@ -371,7 +392,8 @@ def _train(run: _Run) -> dict:
         return {"format": ck.STATE_FORMAT, "step": step, "epoch": step // per_epoch, "head": task.head,
                 "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                 "scaler": scaler.state_dict() if scaler.is_enabled() else {}, "rng": ck.rng_state(),
-                "best": best, "last_val": last_val, "config": config_to_dict(cfg)}
+                "best": best, "last_val": last_val, "skipped_steps": skipped_steps,
+                "consecutive_skips": consecutive_skips, "config": config_to_dict(cfg)}
 
     def validate() -> dict:
         nonlocal best
@@ -398,9 +420,15 @@ def _train(run: _Run) -> dict:
         train_ds.set_epoch(epoch)
         sampler.set_start((step - epoch * per_epoch) * cfg.batch_size)
         loader = _loader(train_ds, sampler, cfg.batch_size, cfg.data.num_workers, cfg.seed + epoch, True)
+        t_wait = time.perf_counter()
         for batch in loader:
+            t_step = time.perf_counter()
+            data_s = t_step - t_wait
             ddp_model.train()
             freeze_batchnorm(ddp_model, cfg.freeze_bn)
+            # BatchNorm's running statistics change in the forward; a skipped step puts them back, so
+            # that it leaves the whole model as it was (a non-finite forward would poison them).
+            buffers_before = [b.detach().clone() for b in buffers]
             with autocast():
                 loss, scalars, vis = task.loss(ddp_model, batch, ctx.device)
             if ctx.distributed:
@@ -408,29 +436,55 @@ def _train(run: _Run) -> dict:
             opt.zero_grad(set_to_none=True)
             scaler.scale(loss).backward()
             scaler.unscale_(opt)
-            grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.optim.clip_grad)
-            scaler.step(opt)
+            # The guard (docs/TRAINING.md, "Non-finite gradients"): one norm over every gradient, after
+            # unscaling and before clipping, is non-finite exactly when some gradient is. Such a step
+            # is skipped as the GradScaler skips one: no optimizer step, so the weights and AdamW's
+            # moments stay as they were, and the BatchNorm statistics are put back. clip_grad_norm_ is this same norm and clip (torch >= 2.6), so
+            # a run with finite gradients is bit for bit what it was without the guard. Under DDP the
+            # gradients are all-reduced already, so every rank decides the same.
+            grad_norm = torch.nn.utils.get_total_norm([p.grad for p in params if p.grad is not None])
+            mean_loss = float(all_reduce_mean(loss.detach().float(), ctx))
+            finite = bool(torch.isfinite(grad_norm)) and math.isfinite(mean_loss)
+            if finite:
+                torch.nn.utils.clip_grads_with_norm_(params, cfg.optim.clip_grad, grad_norm)
+                scaler.step(opt)  # the GradScaler's own skip (an inf it found) stays possible
+                consecutive_skips = 0
+            else:
+                with torch.no_grad():
+                    for b, before in zip(buffers, buffers_before):
+                        b.copy_(before)
+                skipped_steps += 1
+                consecutive_skips += 1
+                if consecutive_skips >= cfg.max_consecutive_skips:
+                    culprit = first_nonfinite_grad(ddp_model)
+                    raise MochaTrainingError(
+                        f"step {step + 1}: {consecutive_skips} consecutive steps skipped for non-finite "
+                        f"gradients (loss {mean_loss}; first non-finite gradient: "
+                        f"{culprit or 'none, the loss itself'}); stopping (max_consecutive_skips)")
+            # The GradScaler's unscale_ saw these same gradients: after a non-finite step it lowers its
+            # scale, as when its own step skips.
             scaler.update()
             lr = sched.get_last_lr()[0]
             sched.step()
             step += 1
-            mean_loss = float(all_reduce_mean(loss.detach().float(), ctx))
+            if device_sync is not None:
+                device_sync()
+            step_s = time.perf_counter() - t_step
             if ctx.is_main:
-                rec = {"step": step, "loss": mean_loss, "lr": lr, "grad_norm": float(grad_norm), **scalars}
+                rec = {"step": step, "loss": mean_loss, "lr": lr, "grad_norm": float(grad_norm), **scalars,
+                       "skipped": not finite, "skipped_steps": skipped_steps, "step_s": round(step_s, 6),
+                       "data_s": round(data_s, 6)}
                 logger.record(rec)
                 if step % cfg.log_every == 0 or step == cfg.steps:
                     now = time.time()
-                    logger.scalars("train", {**{k: v for k, v in rec.items() if k != "step"},
+                    logger.scalars("train", {**{k: v for k, v in rec.items() if k not in ("step", "skipped")},
                                              "steps_per_s": cfg.log_every / max(now - t_last, 1e-9)}, step)
                     t_last = now
                 if cfg.image_every > 0 and (step % cfg.image_every == 0 or step == 1):
                     logger.images(task.images(vis), step)
                 if logger.bar is not None:
                     logger.bar.update(1)
-                    logger.bar.set_postfix(loss=f"{mean_loss:.4f}", lr=f"{lr:.2e}")
-            if not math.isfinite(mean_loss):
-                raise FloatingPointError(f"loss is {mean_loss} at step {step}; stopping before it spreads to the "
-                                         "checkpoints")
+                    logger.bar.set_postfix(loss=f"{mean_loss:.4f}", lr=f"{lr:.2e}", skipped=skipped_steps)
             if cfg.val_every > 0 and (step % cfg.val_every == 0 or step == cfg.steps):
                 last_val = validate()
             if step % cfg.ckpt_every == 0 or step == cfg.steps:
@@ -439,6 +493,7 @@ def _train(run: _Run) -> dict:
                 barrier(ctx)
             if step >= cfg.steps:
                 break
+            t_wait = time.perf_counter()
         epoch += 1
     logger.close()
     return {"step": step, "best": best, "last_val": last_val, "out_dir": cfg.out_dir}

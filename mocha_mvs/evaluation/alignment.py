@@ -21,7 +21,7 @@ import numpy as np
 
 from mocha_mvs.errors import MochaInputError
 
-__all__ = ["umeyama", "RigErrors", "rig_errors", "apply_similarity_to_cam_T_world"]
+__all__ = ["umeyama", "RigErrors", "rig_errors", "rotation_angle", "apply_similarity_to_cam_T_world"]
 
 
 def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
@@ -106,11 +106,29 @@ def rig_errors(est_cam_T_world: np.ndarray, ref_cam_T_world: np.ndarray) -> RigE
     s, R, t = umeyama(c_est, c_ref)
     aligned_R = est[:, :3, :3] @ R.T
     rel = np.einsum("vij,vkj->vik", ref[:, :3, :3], aligned_R)
-    cos = np.clip((np.trace(rel, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
     centre_err = np.linalg.norm((s * c_est @ R.T + t) - c_ref, axis=1)
     # The point nearest to all optical axes (least squares): sum (I - a a^T) (x - c) = 0.
     axes = ref[:, 2, :3]
     P = np.eye(3)[None] - axes[:, :, None] * axes[:, None, :]
     target = np.linalg.lstsq(P.sum(0), np.einsum("vij,vj->i", P, c_ref), rcond=None)[0]
     radius = float(np.median(np.linalg.norm(c_ref - target, axis=1)))
-    return RigErrors(scale=s, rotation_deg=np.degrees(np.arccos(cos)), centre=centre_err, rig_radius=radius)
+    return RigErrors(scale=s, rotation_deg=np.degrees(rotation_angle(rel)), centre=centre_err, rig_radius=radius)
+
+
+def rotation_angle(R: np.ndarray) -> np.ndarray:
+    """The angle (radians, in [0, pi]) of each ``... x 3 x 3`` rotation.
+
+    ``atan2(|R - R^T| / (2 sqrt 2), (tr R - 1) / 2)``: sine and cosine of the angle, so it is exact to
+    a few ulps at every angle. ``arccos((tr R - 1) / 2)`` alone loses half the digits near 0: a trace
+    off by one ulp (2.2e-16) reads as sqrt(2 * 2.2e-16) = 2.1e-8 rad = 1.2e-6 degrees, which is where a
+    rig that is exact up to rounding landed on some CPUs.
+
+    >>> c, s = np.cos(1e-9), np.sin(1e-9)
+    >>> float(rotation_angle(np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])))
+    1e-09
+    """
+    R = np.asarray(R, dtype=np.float64)
+    skew = R - np.swapaxes(R, -1, -2)
+    sin = np.sqrt((skew**2).sum(axis=(-2, -1)) / 8.0)  # |axis sin| of the three off-diagonal pairs
+    cos = (np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0
+    return np.arctan2(sin, cos)
