@@ -1,18 +1,23 @@
 """Issue 18: ``tools/train_zoo_gpu.sh --cpu-smoke``, the CPU twin of the GPU recipe of the bundled models:
-the carried scans are rendered, packed and unpacked as for the GPU machine, both heads train for two
-steps with the GPU run's overrides, and the weights, metrics, curves and summaries are written."""
+the carried scans are rendered and packed here (``tools/prepare_device_carry.sh zoo-smoke``), then, as on
+the GPU machine, with plyfile, open3d, trimesh and pycolmap unimportable (issue 25), unpacked, both heads
+train for two steps with the GPU run's overrides, and the weights, metrics, curves and summaries are
+written."""
 
 from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import subprocess
+import sys
 import tarfile
 from pathlib import Path, PurePath
 
 import cv2
 import numpy as np
 import pytest
+from gpu_machine import MESSAGE, MISSING, environment
 
 from mocha_mvs.api import load_model
 
@@ -21,12 +26,37 @@ SCRIPT = REPO / "tools" / "train_zoo_gpu.sh"
 
 
 @pytest.fixture(scope="module")
-def smoke(tmp_path_factory) -> Path:
+def carry(tmp_path_factory) -> Path:
+    """The toy scans' carry folder, rendered here: ``mocha synth`` needs open3d."""
+    folder = tmp_path_factory.mktemp("zoo_gpu_carry")
+    proc = subprocess.run(["bash", str(REPO / "tools" / "prepare_device_carry.sh"), "zoo-smoke"], cwd=REPO,
+                          env={**os.environ, "DEVICE_CARRY": str(folder)}, capture_output=True, text=True,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
+    return folder
+
+
+@pytest.fixture(scope="module")
+def gpu_machine(carry, tmp_path_factory) -> dict[str, str]:
+    """The smoke run's environment: the carry folder, and the GPU machine's missing packages blocked."""
+    return {**environment(tmp_path_factory.mktemp("gpu_machine")), "DEVICE_CARRY": str(carry)}
+
+
+@pytest.fixture(scope="module")
+def smoke(gpu_machine, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("zoo_gpu") / "out"
-    proc = subprocess.run(["bash", str(SCRIPT), "--cpu-smoke", str(out)], cwd=REPO, capture_output=True, text=True,
-                          timeout=1200)
+    proc = subprocess.run(["bash", str(SCRIPT), "--cpu-smoke", str(out)], cwd=REPO, env=gpu_machine,
+                          capture_output=True, text=True, timeout=1200)
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
     return out
+
+
+def test_the_smoke_run_cannot_import_what_the_gpu_machine_lacks(smoke, gpu_machine):
+    assert not (smoke / "carry").exists()  # it trained on the carried scans, rendering nothing
+    for name in MISSING:
+        proc = subprocess.run([sys.executable, "-c", f"import {name}"], cwd=REPO, env=gpu_machine,
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 1 and MESSAGE in proc.stderr, name
 
 
 def _pack_scans():
@@ -50,9 +80,9 @@ def test_both_heads_train_and_export(smoke, head, name, key, value):
     assert (smoke / f"summary_{head}.md").read_text().startswith("| steps | mean loss |")
 
 
-def test_the_archive_holds_only_what_the_configs_read(smoke):
+def test_the_archive_holds_only_what_the_configs_read(carry):
     pack = _pack_scans()
-    with tarfile.open(smoke / "carry" / "zoo" / "scans.tar.xz") as tar:
+    with tarfile.open(carry / "zoo-smoke" / "scans.tar.xz") as tar:
         names = tar.getnames()
     assert names and all(pack.wanted(PurePath(n)) for n in names)
     assert "synth_stereo/stereo/scan1/00000000/im0.png" in names

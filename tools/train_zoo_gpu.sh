@@ -8,10 +8,21 @@
 #                                            {mvs,stereo}-tiny-synth-gpu.safetensors (the best validation
 #                                            checkpoint), metrics_{mvs,stereo}.jsonl, curves_{mvs,stereo}.png
 #                                            and summary_{mvs,stereo}.md
-#   tools/train_zoo_gpu.sh --cpu-smoke OUT   the same steps on the CPU: tiny scans rendered here, 2 training
-#                                            steps a head (CI: tests/test_train_zoo_gpu.py)
+#   tools/train_zoo_gpu.sh --cpu-smoke OUT   the same steps on the CPU: toy scans (prepare_device_carry.sh
+#                                            zoo-smoke, rendered into OUT/carry), 2 training steps a head
 #
-# The device tool's call (docs/BENCHMARKS.md, "Device check"): carry [".device_carry/zoo"], command
+# The scans come from DEVICE_CARRY/zoo (--cpu-smoke: DEVICE_CARRY/zoo-smoke), DEVICE_CARRY being
+# .device_carry by default; --cpu-smoke without DEVICE_CARRY renders its own. CI
+# (tests/test_train_zoo_gpu.py) renders them first, then runs --cpu-smoke with DEVICE_CARRY set and
+# plyfile, open3d and trimesh made unimportable, as they are on the GPU machine.
+#
+# The scans are all that is carried, because everything after them runs on what that machine has
+# (Python 3.12, torch, numpy, OpenCV, PyYAML, safetensors, tqdm): tools/pack_scans.py is the standard
+# library's tarfile and lzma; `mocha train` and its data readers import none of plyfile, open3d,
+# trimesh or pycolmap (TensorBoard is optional: without it, metrics.jsonl only); and
+# tools/summarise_training.py draws its curves with OpenCV, not matplotlib.
+#
+# The device tool's call (docs/TRAINING.md, "The GPU recipe"): carry [".device_carry/zoo"], command
 #   tools/train_zoo_gpu.sh runs/zoo_gpu && cp runs/zoo_gpu/*.safetensors runs/zoo_gpu/*.png runs/zoo_gpu/*.jsonl $OUT/
 #
 # Scaled for the GPU: batch 8 instead of 2 (lr 1e-3 instead of 8e-4), float16 autocast with the
@@ -43,10 +54,11 @@ done
 mkdir -p "$OUT"
 
 if [ "$SMOKE" = 1 ]; then
-  # The GPU run's data path on toy scans: render, pack and unpack as prepare_device_carry.sh does.
-  DEVICE_CARRY="$OUT/carry" ZOO_SIZE=64x32 ZOO_MVS_SCANS=2 ZOO_MVS_VIEWS=3 ZOO_STEREO_SCANS=2 ZOO_STEREO_VIEWS=2 \
-    tools/prepare_device_carry.sh zoo
-  ARCHIVE="$OUT/carry/zoo/scans.tar.xz"
+  # The GPU run's data path on toy scans: rendered and packed as for the GPU machine, then unpacked.
+  if [ -z "${DEVICE_CARRY:-}" ]; then
+    DEVICE_CARRY="$OUT/carry" tools/prepare_device_carry.sh zoo-smoke
+  fi
+  ARCHIVE="${DEVICE_CARRY:-$OUT/carry}/zoo-smoke/scans.tar.xz"
   # 64x32 frames: crops that fit them, 2 steps of batch 2 (BatchNorm needs 2 values at the 1/32 level of
   # a 32x32 crop), validation and a checkpoint at step 2.
   RUN=(device=cpu precision=mixed steps=2 batch_size=2 data.num_workers=0 threads=1 val_every=2 ckpt_every=2
@@ -54,7 +66,7 @@ if [ "$SMOKE" = 1 ]; then
   MVS_RUN=("data.crop=[32,64]")
   STEREO_RUN=("data.augment.crop=[32,32]" "data.augment.eraser_size=[8,16]")
 else
-  ARCHIVE=.device_carry/zoo/scans.tar.xz
+  ARCHIVE="${DEVICE_CARRY:-.device_carry}/zoo/scans.tar.xz"
   RUN=(device=cuda precision=mixed steps=1500 batch_size=8 optim.lr=0.001 data.num_workers=8 threads=0
        val_every=250 ckpt_every=250)
   MVS_RUN=()

@@ -439,9 +439,10 @@ def _train(run: _Run) -> dict:
             # The guard (docs/TRAINING.md, "Non-finite gradients"): one norm over every gradient, after
             # unscaling and before clipping, is non-finite exactly when some gradient is. Such a step
             # is skipped as the GradScaler skips one: no optimizer step, so the weights and AdamW's
-            # moments stay as they were, and the BatchNorm statistics are put back. clip_grad_norm_ is this same norm and clip (torch >= 2.6), so
-            # a run with finite gradients is bit for bit what it was without the guard. Under DDP the
-            # gradients are all-reduced already, so every rank decides the same.
+            # moments stay as they were, and the BatchNorm statistics are put back. clip_grad_norm_ is
+            # this same norm and clip (torch >= 2.6), so a run with finite gradients is bit for bit what
+            # it was without the guard. Under DDP the gradients are all-reduced already, so every rank
+            # decides the same.
             grad_norm = torch.nn.utils.get_total_norm([p.grad for p in params if p.grad is not None])
             mean_loss = float(all_reduce_mean(loss.detach().float(), ctx))
             finite = bool(torch.isfinite(grad_norm)) and math.isfinite(mean_loss)

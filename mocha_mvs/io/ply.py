@@ -1,5 +1,9 @@
 """PLY point clouds (and triangle meshes, for the DTU evaluator's surface mode): read through plyfile, written directly.
 
+plyfile is imported by :func:`read_ply` alone, not with this module: writing needs no plyfile, and
+``mocha_mvs.io`` (hence the trainer, ``mocha train`` and the device check) must import on the GPU
+machine, which has no plyfile.
+
 Written clouds are binary little endian with ``x y z`` float32, optional ``nx ny nz`` float32,
 ``red green blue`` uint8 and ``confidence`` float32: the layout MeshLab, Open3D and CloudCompare
 open, and the one the official DTU reader takes. Reading and writing go through numpy structured
@@ -16,7 +20,6 @@ import os
 from dataclasses import dataclass
 
 import numpy as np
-import plyfile
 
 from mocha_mvs.errors import MochaFormatError, MochaInputError
 from mocha_mvs.io.atomic import atomic_open
@@ -53,16 +56,27 @@ def _stack(vertex: np.ndarray, names: tuple[str, ...], dtype=None) -> np.ndarray
     return out if dtype is None else out.astype(dtype)
 
 
+def _plyfile(path: str):
+    """The plyfile module, or a one-line :class:`MochaInputError` naming ``path`` and the missing package."""
+    try:
+        import plyfile
+    except ImportError:
+        raise MochaInputError(f"{path}: reading a PLY file needs plyfile, which is not installed "
+                              "(pip install plyfile)") from None
+    return plyfile
+
+
 def read_ply(path: str | os.PathLike) -> PointCloud:
     """Read a PLY file (binary or ASCII) into a :class:`PointCloud`.
 
     Raises:
-        MochaInputError: the file does not exist.
+        MochaInputError: the file does not exist, or plyfile is not installed.
         MochaFormatError: not a PLY, no ``vertex`` element, no ``x y z`` properties, or truncated.
     """
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise MochaInputError(f"{path}: PLY file not found")
+    plyfile = _plyfile(path)
     try:
         ply = plyfile.PlyData.read(path)
     except (plyfile.PlyParseError, plyfile.PlyHeaderParseError, ValueError, EOFError, UnicodeDecodeError) as e:
