@@ -1,20 +1,24 @@
 """One run that exercises every CUDA path of the project once, with timings and peak memory, and
-writes one JSON report (issue 18).
+writes one JSON report (issue 18), section by section, so that a run cut short still leaves every
+figure it finished.
 
     python3 bench/device_check.py [--device cuda|cpu] [--tiny] --out DIR [--shared DIR] [--synth DIR]
-                                  [--only SECTION ...]
+                                  [--only SECTION ...] [--deadline-scale F] [--deadline SECTION=SECONDS ...]
     python3 bench/device_check.py --prepare-carry DIR     (what tools/prepare_device_carry.sh runs)
 
 Run it from the repository root with the repository importable (``PYTHONPATH=.`` or the project
 installed). The GPU machine reaches no package registry and has torch but neither plyfile, open3d
 nor trimesh: ``tools/prepare_device_carry.sh`` puts everything the check reads there into
 ``.device_carry/check`` (the fixtures, a few DTU cameras and images, the cones pair, tiny
-``mocha synth`` scans and a plyfile wheel), and the check imports nothing that needs open3d or
-trimesh. The exact command is in ``docs/BENCHMARKS.md`` ("Device check").
+``mocha synth`` scans, the 640x512 training scan of the training timings as ``synth_train.tar.xz``
+and a plyfile wheel), and the check imports nothing that needs open3d or trimesh. The exact command
+is in ``docs/BENCHMARKS.md`` ("Device check").
 
-Sections; each one runs even when an earlier one failed, and its entry in the report holds ``ok``
-(true, false, or null with a ``reason`` where it does not apply), ``seconds``, ``error`` (the
-exception, when it raised) and its figures:
+Sections, in this order; each one runs even when an earlier one failed or overran, and its entry in
+the report holds ``ok`` (true, false, or null with a ``reason`` where it does not apply),
+``seconds``, ``cpu_seconds``, ``deadline_s``, ``error`` (the exception, when it raised or overran;
+``traceback`` or, for an overrun, ``stopped_in``: where it was stopped), ``figures_so_far`` (what a
+failed section had measured) and its figures:
 
 * ``stereo_fixture``, ``igev_mvs_fixture``: the official MoCha-Stereo V1.1 and IGEV-MVS fixtures
   (``mocha_mvs.testing.fixtures``, the same code and tolerances as the fixture tests) run on the
@@ -28,10 +32,6 @@ exception, when it raised) and its figures:
 * ``fusion``: ``fuse_scan`` of an analytic scan on the device against the CPU: float64 gives the same
   points (same pixels, xyz within 2e-4 mm), float32 differs in at most 0.2 % of the pixels of a view
   (the bounds of ``tests/test_fusion.py``'s comparisons with the numpy reference).
-* ``timing_mvs``: one depth map, 1600x1152, 5 views, 32 iterations, the IGEV-MVS and the MoCha-MVS
-  configurations; ``timing_stereo``: MoCha-Stereo V1.1 at 1248x384 with 16 and 32 iterations. Each in
-  fp32 (TF32 off), tf32 (CUDA only) and bf16 autocast: median of 3 runs after a warm-up, synchronised,
-  with the peak of ``torch.cuda.max_memory_allocated`` (weights included).
 * ``train_resume_mvs``, ``train_resume_stereo``: ``mocha train`` in mixed precision (float16 with the
   GradScaler on CUDA, bfloat16 on the CPU) for 3 steps on tiny synthetic scans, then the same run
   resumed from its step-1 checkpoint: the resumed steps' losses and learning rates must be the
@@ -39,20 +39,91 @@ exception, when it raised) and its figures:
   scale. On CUDA only the first resumed step is judged on its loss: later steps follow a backward
   pass whose ``grid_sample``/``interpolate`` gradients are accumulated with atomics, so they are
   reported, not judged.
+* The timings, sized as the published figures they are to be read beside (:func:`timing_plan` lists
+  them; H x W throughout, keys ``H<h>xW<w>``). Each forward timing is the median of 5 runs after one
+  warm-up, ``torch.cuda.synchronize`` around each, inside ``mocha_mvs.device.cudnn_benchmark`` (as
+  ``mocha mvs``), with ``torch.cuda.max_memory_allocated`` and ``max_memory_reserved`` over the timed
+  runs (the cache emptied before each warm-up, weights included), in fp32, bf16 and fp16 autocast.
+  fp32 is PyTorch's default float32, as ``mocha mvs --precision fp32`` and the published codes run it
+  (on Ampere and later GPUs cuDNN convolutions in TF32, matmuls in float32; the flags in force are in
+  each entry); the TF32-off accuracy is the fixture sections' business.
 
-The report ``DIR/device_check.json`` (written atomically) also holds the machine (torch, CUDA,
-cuDNN, the device, TF32 defaults) and the wall and CPU time of each section and of the whole run.
-Its ``ok`` is false, and the exit status 1, when any section's ``ok`` is false. Bad arguments exit 2
-with one line.
+  - ``timing_stereo``: MoCha-Stereo V1.1 (``official_v1_1``) at 544x960 (Scene Flow's 540x960 padded
+    to /32) with 1, 4, 8 and 16 iterations: the paper's iteration-count table (0.19, 0.22, 0.26,
+    0.34 s on an A6000).
+  - ``timing_mvs``: one depth map, 5 views (view 23 of scan 24 and its best sources, K scaled from
+    1600x1200, seeded random images), 32 iterations (IGEV-MVS's test setting), the ``igev_mvs`` and
+    ``mocha_mvs`` configurations, at 832x1152 (the size of the same-GPU efficiency table of
+    MVSMamba's Tab. 1, ``../shared/specs/mvs_codebases_and_dtu.md`` §2.1) and 1152x1600 (DTU's test
+    size, IGEV-MVS's resize of 1200x1600).
+  - ``timing_fusion``: ``fuse_scan`` (torch path, on the device) of 49 views at 1152x1600, the
+    analytic scan of ``bench/fusion_speed.py`` on the real DTU cameras, made inside the section
+    (``make_scan_s``; ~1.2 s a view on a loaded dev-2c core, ~700 MB written), then warm: one
+    untimed run, then the median of 3, each opening the inputs afresh (the files in the page cache),
+    points in memory.
+  - ``timing_train_mvs``, ``timing_train_stereo``: 20 steps of ``mocha train`` (precision ``mixed``,
+    batch 2, 22 training iterations, ``deterministic`` off) on 512x640 crops of one 640x512 synthetic
+    scan (5 views, 5 stereo pairs, unpacked from the carry's ``synth_train.tar.xz``): MoCha-MVS
+    (``configs/mvs/dtu.yaml``, 5 views) and MoCha-Stereo V1.1 (``official_v1_1``, 192 px). Reported
+    from ``metrics.jsonl``: each step's ``step_s`` (forward, backward and update, synchronised),
+    ``data_s``, ``skipped`` and the run's ``skipped_steps``, their medians, and the peak memory.
 
-``--tiny`` shrinks every size so that the CPU run takes about a minute (CI runs ``--device cpu --tiny``
-in ``tests/test_device_check.py``): the tiny CPU configurations instead of the official ones, 64x32
-to 128x64 inputs, 1 to 4 iterations, one timed run without warm-up, the warps at 1/4 of full size
-and a 5-view fusion at 160x112 (the probe's networks keep their 96x64, where its bounds were
-measured). Its fixture sections
-compare a tiny seeded model on the device with its own float32 CPU run instead of the recorded
-fixtures (which ``tests/test_stereo_fixture.py`` and ``tests/test_mvs_igev_fixture.py`` check on the
-CPU), so the same device, TF32 and comparison code runs.
+Deadlines. Every section runs under a time limit (:data:`DEADLINES`, seconds, one for ``--tiny`` and
+one for full size; ``--deadline-scale F`` multiplies them all, ``--deadline SECTION=SECONDS`` sets
+one): ``SIGALRM`` (``signal.setitimer``) raises :class:`DeadlineExceeded` in the main thread, the
+section is recorded as failed with ``error`` "deadline of N s exceeded" and what it had measured,
+and the run goes on with the next section. Its limits: Python runs a signal handler between
+bytecodes of the main thread, so the deadline stops Python-level loops and the time between torch
+ops (a forward of many kernels, a training loop, a data loader's wait), but not one long C call
+(a single huge kernel, a ``torch.cuda.synchronize`` on a hung GPU, a blocking read of a dead
+file system): those are stopped only when they return, and a hung GPU only by the device tool's own
+``timeout_s``. The exception unwinds through ``with`` and ``finally`` blocks (temporary folders are
+removed, the trainer restores its switches), but a section stopped inside a ``finally`` of its own
+may leave that cleanup half done. Only on POSIX, from the main thread; elsewhere the sections run
+without a limit (``deadline_enforced`` false in the report).
+
+Budget of the full run on one H100 (the device tool lends one GPU for about 15 minutes in all,
+start-up included; the check must take <= 6 minutes). Not measured yet: no GPU was lent to the
+session that wrote it; the expected figures are estimates from the CPU work and the papers' times.
+
+    section              deadline   expected   what dominates
+    stereo_fixture          20 s      ~8 s     CUDA start-up, the recipe weights of the 97 M-parameter net
+    igev_mvs_fixture        15 s      ~4 s     4 forwards at 128x160
+    precision_probe         20 s      ~6 s     the warps at 1600x1152 (W x H)
+    fusion                  25 s     ~10 s     the CPU side: 10 views at 800x576 (W x H), float64 and float32
+    train_resume_mvs        15 s      ~6 s     trainer start-up, 5 steps, 5 checkpoints
+    train_resume_stereo     15 s      ~6 s     the same
+    timing_stereo           40 s     ~30 s     3 precisions x 4 iteration counts x 6 forwards at 544x960
+    timing_mvs              70 s     ~50 s     2 sizes x 2 configs x 3 precisions x 6 forwards of 32 iterations
+    timing_fusion           45 s     ~35 s     making the 49 views (~30 s), 4 fusions
+    timing_train_mvs        30 s     ~20 s     20 steps, their batches read in between (data_s), the checkpoint
+    timing_train_stereo     35 s     ~25 s     building the net, 20 steps, the 0.5 GB checkpoint
+    sum                    330 s    ~200 s     + ~10 s of imports and CUDA start-up before the first section
+
+Each timing section measures its most comparable figure first (the smaller MVS size, fp32), so a
+deadline cuts the least needed ones; ``--only`` and ``--deadline-scale`` rerun what was cut.
+
+The report ``DIR/device_check.json`` is written atomically after every section (and after every
+timed configuration within the timing sections): ``complete`` false, ``ok`` null, the
+``sections_pending`` still to run and the ``running`` section's ``figures_so_far``, until the last
+write, which has ``complete`` true, ``ok`` and the totals (wall and CPU time of the whole run, the
+peak RSS). It also holds the machine: torch, CUDA, cuDNN, the GPU's name, capability, total memory
+and multiprocessors, the TF32 defaults, the CPU's model and ISA flags (``cpu_isa``: avx2,
+avx512f, avx512_bf16, amx_bf16, amx_tile, ... from ``/proc/cpuinfo``, booleans), the ISA ATen
+dispatches to (``torch.backends.cpu.get_cpu_capability``) and oneDNN's version and bf16/fp16
+support. Its ``ok`` is false, and the exit status 1, when any section's ``ok`` is false. Bad
+arguments exit 2 with one line.
+
+``--tiny`` shrinks every size so that the CPU run takes about a minute (CI runs ``--device cpu
+--tiny`` in ``tests/test_device_check.py``): the tiny CPU configurations instead of the official
+ones, 32x64 to 64x128 (H x W) inputs, 1 to 4 iterations, one warm-up and one timed run, the warps at
+1/4 of full size, a 5-view fusion at 112x160 and 3 training steps on the tiny scans (the probe's
+networks keep their 64x96, where its bounds were measured); the stereo timings in fp32 only (half
+precision is emulated on a CPU without bf16/fp16 oneDNN kernels, ~2 s a tiny stereo forward; the MVS
+twin runs all three). Its fixture sections compare a tiny seeded model on the device with its own
+float32 CPU run instead of the recorded fixtures (which ``tests/test_stereo_fixture.py`` and
+``tests/test_mvs_igev_fixture.py`` check on the CPU), so the same device, TF32 and comparison code
+runs. The tiny scans are made (or found) once, when the first section that needs them starts.
 """
 
 from __future__ import annotations
@@ -60,32 +131,45 @@ from __future__ import annotations
 import argparse
 import contextlib
 import copy
+import gc
 import importlib.metadata
 import json
 import os
 import platform
+import re
 import resource
 import shutil
+import signal
 import statistics
 import sys
+import tarfile
 import tempfile
+import threading
 import time
 import traceback
-from dataclasses import dataclass
-from pathlib import Path
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path, PurePath
 
 import numpy as np
 import torch
 
-from mocha_mvs.device import autocast_context, resolve_device
+from mocha_mvs.device import autocast_context, cudnn_benchmark, resolve_device
 from mocha_mvs.errors import MochaError, MochaInputError
 
 ROOT = Path(__file__).resolve().parents[1]
 CARRY = ROOT / ".device_carry" / "check"
 REPORT = "device_check.json"
-FORMAT = "mocha-device-check/1"
-SECTIONS = ("stereo_fixture", "igev_mvs_fixture", "precision_probe", "fusion", "timing_mvs", "timing_stereo",
-            "train_resume_mvs", "train_resume_stereo")
+FORMAT = "mocha-device-check/2"
+SECTIONS = ("stereo_fixture", "igev_mvs_fixture", "precision_probe", "fusion", "train_resume_mvs",
+            "train_resume_stereo", "timing_stereo", "timing_mvs", "timing_fusion", "timing_train_mvs",
+            "timing_train_stereo")
+# Seconds a section may take: (--tiny, full size). The full column is the H100 budget of the module
+# docstring (330 s in all); the tiny one only catches a hang, on a loaded 2-core CI machine.
+DEADLINES = {"stereo_fixture": (120, 20), "igev_mvs_fixture": (120, 15), "precision_probe": (180, 20),
+             "fusion": (120, 25), "train_resume_mvs": (180, 15), "train_resume_stereo": (180, 15),
+             "timing_stereo": (120, 40), "timing_mvs": (120, 70), "timing_fusion": (120, 45),
+             "timing_train_mvs": (180, 30), "timing_train_stereo": (180, 35)}
 
 # What the check reads from ../shared, relative to it; --prepare-carry copies these (and the views
 # of the probe's rig, read from pair.txt) and nothing else.
@@ -97,13 +181,116 @@ SHARED_FILES = ("reference/random_weights.py", "reference/mocha_stereo/keys_v1_1
 SHARED_DIRS = ("data/dtu_scan24/cams_full",)
 DTU = "data/dtu_scan24"
 CONES = "data/middlebury_v2_4pairs/cones"
-# The training section's data: tests/test_train_engine.py's instant scans, light 3 only.
+# The training sections' tiny data: tests/test_train_engine.py's instant scans, light 3 only.
 SYNTH = {"num_scans": 2, "size": (64, 32), "num_views": 8, "seed": 0, "lights": [3]}
-
-# (size W x H, views, iterations) of the timed forwards, full and --tiny.
-MVS_TIMING = {False: ("1600x1152", 5, 32, ("igev_mvs", "mocha_mvs")), True: ("64x32", 3, 2, ("tiny_cpu",))}
-STEREO_TIMING = {False: ("1248x384", (16, 32), "official_v1_1"), True: ("64x32", (1, 2), "tiny_cpu")}
+# The training timings' scan (W x H as mocha synth): 512x640 crops of it are whole frames. One scan,
+# 5 views (a reference and IGEV-MVS's 4 sources) and their 5 stereo pairs: 6.7 MiB packed.
+TRAIN_SYNTH = {"num_scans": 1, "size": (640, 512), "num_views": 5, "seed": 0, "lights": [3]}
+TRAIN_ARCHIVE = "synth_train.tar.xz"
+STEREO_FILES = ("im0.png", "im1.png", "disp0GT.pfm")  # what data.kind synthetic reads of a pair
 TRAIN_LOSS_RTOL = 1e-5  # tests/test_train_engine.py's resume comparison
+ISA_FLAGS = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx_vnni", "avx512f", "avx512bw", "avx512vl",
+             "avx512_vnni", "avx512_bf16", "avx512_fp16", "amx_tile", "amx_bf16", "amx_int8", "amx_fp16")
+
+
+def timing_plan(tiny: bool) -> dict[str, dict]:
+    """What each timing section runs, full size or ``--tiny``: sizes (H, W), views, iterations,
+    configurations, precisions, warm-up and timed runs, training steps and overrides. Cheap (no torch
+    work), so that the full plan is checked where it cannot run."""
+    if tiny:
+        # Half precision on a CPU without bf16/fp16 oneDNN kernels (AVX2) is emulated, ~2 s a tiny stereo
+        # forward: the stereo twin runs fp32 only, the MVS one (the same timing code) all three.
+        runs = {"warmup": 1, "repeats": 1}
+        mvs = {"sizes": [(32, 64), (64, 64)], "views": 3, "iters": 2, "configs": ["tiny_cpu"],
+               "precisions": ["fp32", "bf16", "fp16"]}
+        stereo = {"size": (32, 64), "iters": [1, 2], "config": "tiny_cpu", "precisions": ["fp32"]}
+        fusion = {"views": 5, "size": (112, 160), "modes": ["dynamic"], "warmup": 1, "repeats": 1}
+    else:
+        runs = {"warmup": 1, "repeats": 5}
+        mvs = {"sizes": [(832, 1152), (1152, 1600)], "views": 5, "iters": 32, "configs": ["igev_mvs", "mocha_mvs"],
+               "precisions": ["fp32", "bf16", "fp16"]}
+        stereo = {"size": (544, 960), "iters": [1, 4, 8, 16], "config": "official_v1_1",
+                  "precisions": ["fp32", "bf16", "fp16"]}
+        fusion = {"views": 49, "size": (1152, 1600), "modes": ["dynamic"], "warmup": 1, "repeats": 3}
+    return {"timing_mvs": {**mvs, **runs}, "timing_stereo": {**stereo, **runs},
+            "timing_fusion": fusion,
+            "timing_train_mvs": _train_plan("mvs", tiny), "timing_train_stereo": _train_plan("stereo", tiny)}
+
+
+def _train_plan(head: str, tiny: bool) -> dict:
+    steps = 3 if tiny else 20
+    common = [f"steps={steps}", "val_every=0", "val_at_start=false", f"ckpt_every={steps}", "keep_last=1",
+              "precision=mixed", "deterministic=false", "progress=false", "tensorboard=false", "image_every=0",
+              "data.num_workers=0", "data.train_scans=[1]", "data.val_scans=[1]"]
+    if head == "mvs":
+        if tiny:
+            crop, config, extra = (32, 64), "configs/instant/mvs.yaml", []
+        else:
+            # The DTU recipe (5 views, batch 2, 22 iterations) on the synthetic layout (Cameras/ at the
+            # image size, depth maps at the image size).
+            crop, config = (512, 640), "configs/mvs/dtu.yaml"
+            extra = ["threads=0", "batch_size=2", "train_iters=22", "data.layout.cam_dir=Cameras",
+                     "data.layout.intrinsics_scale=1.0", "data.layout.depth_transform=none"]
+        overrides = [*common, *extra, "data.lights=[3]", "data.val_lights=[3]", f"data.crop=[{crop[0]},{crop[1]}]"]
+    else:
+        if tiny:
+            crop, extra = (32, 32), []
+        else:
+            # No full stereo training config ships: the official V1.1 network with the instant config's
+            # synthetic data, MoCha-Stereo's training iterations, lr and eraser.
+            crop = (512, 640)
+            extra = ["threads=0", f"model_config={ROOT / 'configs' / 'stereo' / 'official_v1_1.yaml'}",
+                     "model.max_disp=192", "model.remp=true", "model.iters=16", "max_disp=192", "batch_size=2",
+                     "train_iters=22", "optim.lr=0.0002", "data.augment.eraser_size=[50,100]"]
+        config = "configs/instant/stereo.yaml"
+        overrides = [*common, *extra, f"data.augment.crop=[{crop[0]},{crop[1]}]"]
+    return {"config": config, "steps": steps, "crop": crop, "overrides": overrides,
+            "scans": "tiny" if tiny else "train"}
+
+
+def deadlines(tiny: bool, scale: float = 1.0, given: dict[str, float] | None = None) -> dict[str, float]:
+    """Each section's limit in seconds: :data:`DEADLINES` times ``scale``, then ``given`` as is."""
+    out = {name: round(limits[0 if tiny else 1] * scale, 3) for name, limits in DEADLINES.items()}
+    out.update(given or {})
+    return out
+
+
+class DeadlineExceeded(BaseException):
+    """A section overran its deadline. A BaseException, as KeyboardInterrupt: the sections' own
+    ``except Exception`` handlers (the trainer's, torch's) must not swallow it."""
+
+    def __init__(self, seconds: float):
+        super().__init__(f"deadline of {seconds:g} s exceeded")
+        self.seconds = seconds
+
+
+def can_enforce_deadlines() -> bool:
+    return hasattr(signal, "setitimer") and threading.current_thread() is threading.main_thread()
+
+
+@contextlib.contextmanager
+def deadline(seconds: float | None):
+    """Raise :class:`DeadlineExceeded` in the block once ``seconds`` have passed (see the module
+    docstring for what this can and cannot stop). No limit for None or where it cannot be enforced."""
+    if seconds is None or not can_enforce_deadlines():
+        yield
+        return
+    armed = True
+
+    def on_alarm(signum, frame):
+        if armed:  # the block may have ended between the timer's expiry and its cancellation below
+            raise DeadlineExceeded(seconds)
+
+    previous = signal.signal(signal.SIGALRM, on_alarm)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    try:
+        yield
+    finally:
+        armed = False
+        try:
+            signal.setitimer(signal.ITIMER_REAL, 0)
+        finally:
+            signal.signal(signal.SIGALRM, previous)
 
 
 @dataclass
@@ -111,7 +298,11 @@ class Context:
     device: torch.device
     tiny: bool
     shared: Path
-    synth: Path
+    work: Path  # the run's temporary folder: scans made or unpacked on first need, per-section scratch
+    synth: Path | None = None  # tiny scans given (--synth) or carried; None: render on first need
+    figures: dict = field(default_factory=dict)  # the running section's figures, kept if it fails
+    save: Callable[[], None] = lambda: None  # rewrite the report with figures (between timed configs)
+    _scans: dict = field(default_factory=dict)
 
     @property
     def cuda(self) -> bool:
@@ -120,6 +311,38 @@ class Context:
     @property
     def reference(self) -> Path:
         return self.shared / "reference"
+
+    def scans(self, kind: str) -> Path:
+        """The ``tiny`` (:data:`SYNTH`) or ``train`` (:data:`TRAIN_SYNTH`) scans, made once, on first need:
+        found (``--synth``, the carry), unpacked (the carry's archive) or rendered (needs open3d). A
+        failure is remembered, so the sections after the first that needed them fail at once."""
+        if kind not in self._scans:
+            try:
+                self._scans[kind] = self._make_scans(kind)
+            except Exception as e:
+                self._scans[kind] = RuntimeError(f"making the {kind} scans failed: {type(e).__name__}: {e}")
+                raise
+        got = self._scans[kind]
+        if isinstance(got, Exception):
+            raise got
+        return got
+
+    def _make_scans(self, kind: str) -> Path:
+        if kind == "tiny":
+            if self.synth is not None:
+                return self.synth
+            if (CARRY / "synth_tiny" / "Cameras" / "pair.txt").is_file():
+                return (CARRY / "synth_tiny").resolve()
+            make_synth(self.work / "synth_tiny")
+            return self.work / "synth_tiny"
+        if kind != "train":
+            raise ValueError(f"unknown scans {kind!r}")
+        folder = self.work / "synth_train"
+        if (CARRY / TRAIN_ARCHIVE).is_file():
+            unpack_scans(CARRY / TRAIN_ARCHIVE, folder)
+        else:
+            make_synth(folder, TRAIN_SYNTH)
+        return folder
 
 
 # ------------------------------------------------------------------------------------------- helpers
@@ -172,26 +395,54 @@ def clean(value):
     return value
 
 
-def size_of(text: str) -> tuple[int, int]:
-    w, h = (int(v) for v in text.split("x"))
-    return w, h
+def size_key(h: int, w: int) -> str:
+    return f"H{h}xW{w}"
 
 
 def machine(device: torch.device) -> dict:
     info = {"python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__,
             "cuda_runtime": torch.version.cuda, "device": str(device), "threads": torch.get_num_threads(),
-            "cpu_count": os.cpu_count(), "platform": platform.platform(),
+            "cpu_count": os.cpu_count(), "platform": platform.platform(), "cpu_model": _cpu_model(),
+            "cpu_isa": cpu_isa(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "onednn": _onednn(),
             "tf32_defaults": {"matmul": torch.backends.cuda.matmul.allow_tf32,
                               "cudnn": torch.backends.cudnn.allow_tf32},
             "plyfile": _version("plyfile")}
     if device.type == "cuda":
         props = torch.cuda.get_device_properties(device)
-        info.update(name=props.name, capability=f"{props.major}.{props.minor}",
+        info.update(name=props.name, capability=f"{props.major}.{props.minor}", total_memory_bytes=props.total_memory,
                     memory_gib=round(props.total_memory / 2**30, 2), multiprocessors=props.multi_processor_count,
                     cudnn=torch.backends.cudnn.version())
     else:
-        info["name"] = _cpu_model()
+        info["name"] = info["cpu_model"]
     return info
+
+
+def cpu_isa(cpuinfo: str = "/proc/cpuinfo") -> dict:
+    """``{"source", "flags": {name: bool}}`` for :data:`ISA_FLAGS`, from the first ``flags`` line of
+    ``cpuinfo`` (x86 Linux); ``flags`` empty, and ``source`` saying why, where there is none."""
+    try:
+        with open(cpuinfo) as f:
+            line = next((ln for ln in f if ln.startswith("flags")), None)
+    except OSError as e:
+        return {"source": f"unavailable: {e}", "flags": {}}
+    if line is None:
+        return {"source": f"unavailable: no flags line in {cpuinfo}", "flags": {}}
+    present = set(line.split(":", 1)[1].split())
+    return {"source": cpuinfo, "flags": {name: name in present for name in ISA_FLAGS}}
+
+
+def _onednn() -> dict:
+    """oneDNN as torch was built with it: version (from the build configuration) and whether its bf16
+    and fp16 kernels run on this CPU (private torch calls: None where this torch lacks them)."""
+    found = re.search(r"(?:MKL-DNN|oneDNN)\D*v?(\d+(?:\.\d+)+)", torch.__config__.show())
+    out = {"available": torch.backends.mkldnn.is_available(), "version": found.group(1) if found else None}
+    for key, name in (("bf16_supported", "_is_mkldnn_bf16_supported"), ("fp16_supported", "_is_mkldnn_fp16_supported")):
+        try:
+            out[key] = bool(getattr(torch.ops.mkldnn, name)())
+        except (AttributeError, RuntimeError):
+            out[key] = None
+    return out
 
 
 def _version(package: str) -> str:
@@ -401,20 +652,44 @@ def _compare_clouds(cpu, dev, *, exact: bool, pixels: int) -> dict:
 # ------------------------------------------------------------------------------------------- timings
 
 
-def _precisions(ctx: Context) -> tuple[str, ...]:
-    return ("fp32", "tf32", "bf16") if ctx.cuda else ("fp32", "bf16")
+def _tf32_flags() -> dict:
+    return {"matmul": torch.backends.cuda.matmul.allow_tf32, "cudnn": torch.backends.cudnn.allow_tf32}
 
 
-def _timed(forward, ctx: Context) -> dict:
-    """Median wall time of ``forward()`` after warm-up (synchronised), and the peak allocated memory."""
-    warmup, repeats = (0, 1) if ctx.tiny else (1, 3)  # --tiny only exercises the path; nothing is measured
+def _release(ctx: Context) -> None:
+    gc.collect()  # a failed section's traceback frames may still hold its tensors
+    if ctx.cuda:
+        torch.cuda.empty_cache()
+
+
+def _memory_start(ctx: Context) -> dict:
+    """Reset the peak counters; what is allocated now (weights, inputs) is the baseline."""
+    if not ctx.cuda:
+        return {}
+    synchronize(ctx.device)
+    torch.cuda.reset_peak_memory_stats(ctx.device)
+    return {"allocated_before_gib": torch.cuda.memory_allocated(ctx.device) / 2**30}
+
+
+def _memory_peaks(ctx: Context) -> dict:
+    if not ctx.cuda:
+        return {"max_memory_allocated_gib": "n/a on the CPU (the process's peak RSS is in the report's machine entry)"}
+    return {"max_memory_allocated_gib": torch.cuda.max_memory_allocated(ctx.device) / 2**30,
+            "max_memory_reserved_gib": torch.cuda.max_memory_reserved(ctx.device) / 2**30}
+
+
+def _timed(forward, ctx: Context, warmup: int, repeats: int) -> dict:
+    """Median wall time of ``forward()`` after ``warmup`` calls (synchronised), and the peak memory of
+    the timed calls; the cache is emptied first, so the reserved peak is this configuration's own."""
+    _release(ctx)
     with torch.inference_mode():
+        warm = []
         for _ in range(warmup):
+            t0 = time.perf_counter()
             forward()
-        synchronize(ctx.device)
-        if ctx.cuda:
-            torch.cuda.reset_peak_memory_stats(ctx.device)
-            before = torch.cuda.memory_allocated(ctx.device)
+            synchronize(ctx.device)
+            warm.append(time.perf_counter() - t0)
+        memory = _memory_start(ctx)
         times = []
         for _ in range(repeats):
             t0 = time.perf_counter()
@@ -422,36 +697,31 @@ def _timed(forward, ctx: Context) -> dict:
             synchronize(ctx.device)
             times.append(time.perf_counter() - t0)
         finite = bool(torch.isfinite(out.estimate).all())
-    res = {"median_s": statistics.median(times), "runs_s": [round(t, 4) for t in times], "finite": finite}
-    if ctx.cuda:
-        res.update(peak_allocated_gib=torch.cuda.max_memory_allocated(ctx.device) / 2**30,
-                   allocated_before_gib=before / 2**30)
-    else:
-        res["peak_allocated_gib"] = "n/a on the CPU (the process's peak RSS is in the report's machine entry)"
-    return res
+    return {"median_s": statistics.median(times), "runs_s": [round(t, 5) for t in times],
+            "warmup_s": [round(t, 5) for t in warm], "finite": finite, **memory, **_memory_peaks(ctx),
+            "tf32": _tf32_flags()}
 
 
-def _time_precisions(forward, ctx: Context) -> dict:
-    out = {}
-    for precision in _precisions(ctx):
-        with tf32(precision == "tf32"), autocast_context("bf16" if precision == "bf16" else "fp32", ctx.device):
-            out[precision] = _timed(forward, ctx)
-    return out
+def _time_precisions(forward, ctx: Context, plan: dict, into: dict) -> None:
+    """Time ``forward`` under each of the plan's precisions into ``into``, saving the report after each."""
+    for precision in plan["precisions"]:
+        with autocast_context(precision, ctx.device):
+            into[precision] = _timed(forward, ctx, plan["warmup"], plan["repeats"])
+        ctx.save()
 
 
-def _release(ctx: Context) -> None:
-    if ctx.cuda:
-        torch.cuda.empty_cache()
+def _all_finite(tree) -> bool:
+    if isinstance(tree, dict):
+        if "finite" in tree:
+            return tree["finite"] is True
+        return all(_all_finite(v) for v in tree.values())
+    return True
 
 
-def timing_mvs(ctx: Context) -> dict:
+def _mvs_inputs(ctx: Context, h: int, w: int, num_views: int) -> list[torch.Tensor]:
     from mocha_core.geometry import scale_intrinsics
-    from mocha_mvs.config import load_config
     from mocha_mvs.io import read_cam, read_pair
-    from mocha_mvs.mvs import MochaMVS, MVSConfig
 
-    size, num_views, iters, configs = MVS_TIMING[ctx.tiny]
-    w, h = size_of(size)
     dtu = ctx.shared / DTU
     # View 23 of scan 24 and its best sources (bench/mvs_speed.py's depth map), K scaled from 1600x1200.
     views = [23] + read_pair(dtu / "pair.txt", num_views=49).sources_of(23)[:num_views - 1]
@@ -461,35 +731,98 @@ def timing_mvs(ctx: Context) -> dict:
     T = torch.as_tensor(np.stack([c.cam_T_world for c in cams]), dtype=torch.float32)
     depth_min, depth_max = cams[0].depth_range()
     images = torch.rand(1, num_views, 3, h, w, generator=torch.Generator().manual_seed(0))
-    inputs = [t.to(ctx.device) for t in (images, K[None], T[None], torch.tensor([depth_min], dtype=torch.float64),
-                                         torch.tensor([depth_max], dtype=torch.float64))]
-    out = {"size": size, "views": num_views, "iters": iters, "configs": {}}
-    for name in configs:
+    return [t.to(ctx.device) for t in (images, K[None], T[None], torch.tensor([depth_min], dtype=torch.float64),
+                                       torch.tensor([depth_max], dtype=torch.float64))]
+
+
+def timing_mvs(ctx: Context) -> dict:
+    from mocha_mvs.config import load_config
+    from mocha_mvs.mvs import MochaMVS, MVSConfig
+
+    plan = timing_plan(ctx.tiny)["timing_mvs"]
+    out = ctx.figures
+    out.update(views=plan["views"], iters=plan["iters"], warmup=plan["warmup"], repeats=plan["repeats"], sizes={})
+    models = {}
+    for name in plan["configs"]:
         torch.manual_seed(0)
-        model = MochaMVS(load_config(MVSConfig, ROOT / "configs" / "mvs" / f"{name}.yaml")).eval().to(ctx.device)
-        out["configs"][name] = _time_precisions(lambda m=model: m(*inputs, iters=iters), ctx)
-        del model
-        _release(ctx)
-    ok = all(r["finite"] for c in out["configs"].values() for r in c.values())
-    return {"ok": ok, **out}
+        models[name] = MochaMVS(load_config(MVSConfig, ROOT / "configs" / "mvs" / f"{name}.yaml")).eval()
+    with cudnn_benchmark(ctx.device) as benchmark:
+        out["cudnn_benchmark"] = benchmark
+        for h, w in plan["sizes"]:
+            inputs = _mvs_inputs(ctx, h, w, plan["views"])
+            entry = out["sizes"][size_key(h, w)] = {}
+            for name, model in models.items():
+                model.to(ctx.device)  # one model's weights on the device at a time, as in a published figure
+                entry[name] = {}
+                _time_precisions(lambda m=model, x=inputs: m(*x, iters=plan["iters"]), ctx, plan, entry[name])
+                model.to("cpu")
+            del inputs  # before the next size's inputs are made
+    return {"ok": _all_finite(out["sizes"]), **out}
 
 
 def timing_stereo(ctx: Context) -> dict:
     from mocha_mvs.config import load_config
     from mocha_mvs.stereo import MochaStereo, StereoConfig
 
-    size, iters_list, name = STEREO_TIMING[ctx.tiny]
-    w, h = size_of(size)
+    plan = timing_plan(ctx.tiny)["timing_stereo"]
+    h, w = plan["size"]
+    out = ctx.figures
+    out.update(size=size_key(h, w), config=plan["config"], warmup=plan["warmup"], repeats=plan["repeats"], iters={})
     g = torch.Generator().manual_seed(0)
     left, right = (torch.rand(1, 3, h, w, generator=g).mul(255).to(ctx.device) for _ in range(2))
     torch.manual_seed(0)
-    model = MochaStereo(load_config(StereoConfig, ROOT / "configs" / "stereo" / f"{name}.yaml")).eval().to(ctx.device)
-    out = {"size": size, "config": name, "iters": {}}
-    for iters in iters_list:
-        out["iters"][str(iters)] = _time_precisions(lambda it=iters, m=model: m(left, right, iters=it), ctx)
-    del model
-    _release(ctx)
-    ok = all(r["finite"] for c in out["iters"].values() for r in c.values())
+    config = load_config(StereoConfig, ROOT / "configs" / "stereo" / f"{plan['config']}.yaml")
+    model = MochaStereo(config).eval().to(ctx.device)
+    with cudnn_benchmark(ctx.device) as benchmark:
+        out["cudnn_benchmark"] = benchmark
+        # Precision outside, iterations inside: a cut run keeps whole precisions.
+        for precision in plan["precisions"]:
+            for iters in plan["iters"]:
+                with autocast_context(precision, ctx.device):
+                    out["iters"].setdefault(str(iters), {})[precision] = _timed(
+                        lambda it=iters: model(left, right, iters=it), ctx, plan["warmup"], plan["repeats"])
+                ctx.save()
+    return {"ok": _all_finite(out["iters"]), **out}
+
+
+def timing_fusion(ctx: Context) -> dict:
+    import fusion_speed
+
+    from mocha_mvs.fusion.config import FusionConfig
+    from mocha_mvs.fusion.fuse import fuse_scan
+    from mocha_mvs.fusion.inputs import open_inputs
+
+    plan = timing_plan(ctx.tiny)["timing_fusion"]
+    h, w = plan["size"]
+    out = ctx.figures
+    out.update(views=plan["views"], size=size_key(h, w), backend="torch", warmup=plan["warmup"],
+               repeats=plan["repeats"], modes={})
+    with tempfile.TemporaryDirectory(prefix="timing_fusion_", dir=ctx.work) as tmp:
+        root = Path(tmp)
+        t0 = time.perf_counter()
+        fusion_speed.make_scan(root, plan["views"], w, h, dtu=ctx.shared / DTU)
+        out["make_scan_s"] = round(time.perf_counter() - t0, 3)
+        ctx.save()
+        for mode in plan["modes"]:
+            times, memory, points = [], {}, None
+            for i in range(plan["warmup"] + plan["repeats"]):
+                if i == plan["warmup"]:
+                    _release(ctx)
+                    memory = _memory_start(ctx)
+                t0 = time.perf_counter()
+                # As a second `mocha fuse` of the same scan: inputs opened afresh, files in the page cache.
+                result = fuse_scan(open_inputs(root / "scan", root / "depths"), FusionConfig(mode=mode),
+                                   device=ctx.device, backend="torch")
+                synchronize(ctx.device)
+                times.append(time.perf_counter() - t0)
+                points = len(result)
+                del result
+            timed = times[plan["warmup"]:]
+            out["modes"][mode] = {"median_s": statistics.median(timed), "runs_s": [round(t, 4) for t in timed],
+                                  "warmup_s": [round(t, 4) for t in times[:plan["warmup"]]], "points": points,
+                                  **memory, **_memory_peaks(ctx)}
+            ctx.save()
+    ok = all(m["points"] and m["points"] > 0 for m in out["modes"].values())
     return {"ok": ok, **out}
 
 
@@ -513,11 +846,11 @@ def train_resume(ctx: Context, head: str) -> dict:
 
     config = str(ROOT / "configs" / "instant" / f"{head}.yaml")
     steps = 3
-    common = [f"data.root={ctx.synth}", f"steps={steps}", "ckpt_every=1", f"keep_last={steps}", "val_every=0",
-              "precision=mixed", f"device={ctx.device}", "deterministic=true", "progress=false",
+    common = [f"data.root={ctx.scans('tiny')}", f"steps={steps}", "ckpt_every=1", f"keep_last={steps}",
+              "val_every=0", "precision=mixed", f"device={ctx.device}", "deterministic=true", "progress=false",
               "tensorboard=false", "image_every=0"]
     common += ["data.lights=[3]", "data.val_lights=[3]"] if head == "mvs" else ["data.augment.crop=[32,32]"]
-    with tempfile.TemporaryDirectory(prefix=f"device_check_{head}_") as tmp, restored_torch_state():
+    with tempfile.TemporaryDirectory(prefix=f"train_resume_{head}_", dir=ctx.work) as tmp, restored_torch_state():
         whole, resumed = Path(tmp) / "whole", Path(tmp) / "resumed"
         train(config, [*common, f"out_dir={whole}"])
         train(config, [*common, f"out_dir={resumed}"], resume=str(whole / "checkpoints" / "step_00000001"))
@@ -537,42 +870,171 @@ def train_resume(ctx: Context, head: str) -> dict:
             "grad_scaler_scale": scales}
 
 
+def timing_train(ctx: Context, head: str) -> dict:
+    """The plan's training steps, timed by the trainer itself (``step_s`` in metrics.jsonl)."""
+    from mocha_mvs.engine.trainer import train
+
+    plan = timing_plan(ctx.tiny)[f"timing_train_{head}"]
+    out = ctx.figures
+    out.update(config=plan["config"], steps=plan["steps"], crop=size_key(*plan["crop"]), overrides=plan["overrides"])
+    root = ctx.scans(plan["scans"])
+    with tempfile.TemporaryDirectory(prefix=f"timing_train_{head}_", dir=ctx.work) as tmp, restored_torch_state():
+        run = Path(tmp) / "run"
+        with cudnn_benchmark(ctx.device) as benchmark:
+            out["cudnn_benchmark"] = benchmark
+            _release(ctx)
+            memory = _memory_start(ctx)
+            t0 = time.perf_counter()
+            train(str(ROOT / plan["config"]), [*plan["overrides"], f"data.root={root}", f"device={ctx.device}",
+                                               f"out_dir={run}"])
+            out["train_wall_s"] = round(time.perf_counter() - t0, 3)  # start-up and the final checkpoint included
+            out.update(memory, **_memory_peaks(ctx))
+        records = _train_records(run)
+    steps = sorted(records)
+    if steps != list(range(1, plan["steps"] + 1)):
+        raise RuntimeError(f"metrics.jsonl logged steps {steps}, expected 1..{plan['steps']}")
+    missing = [k for k in ("step_s", "data_s", "skipped", "skipped_steps") if k not in records[1]]
+    if missing:
+        raise RuntimeError(f"metrics.jsonl's training records have no {', '.join(missing)} (the trainer's "
+                           "per-step timing fields)")
+    step_s = [records[s]["step_s"] for s in steps]
+    out.update(step_s=step_s, median_step_s=statistics.median(step_s),
+               # The first step also pays cuDNN's algorithm search and the allocator's growth.
+               median_step_s_after_first=statistics.median(step_s[1:]) if len(step_s) > 1 else None,
+               data_s=[records[s]["data_s"] for s in steps],
+               median_data_s=statistics.median(records[s]["data_s"] for s in steps),
+               skipped=[records[s]["skipped"] for s in steps], skipped_steps=records[steps[-1]]["skipped_steps"],
+               losses={s: records[s]["loss"] for s in steps})
+    applied = [s for s in steps if not records[s]["skipped"]]
+    ok = (bool(applied) and all(np.isfinite(records[s]["loss"]) for s in applied)
+          and all(t > 0 for t in step_s))
+    return {"ok": bool(ok), **out}
+
+
 # ------------------------------------------------------------------------------------------- running
 
 
-def run_sections(ctx: Context, names: list[str]) -> dict:
-    table = {"stereo_fixture": stereo_fixture, "igev_mvs_fixture": igev_mvs_fixture,
-             "precision_probe": precision_probe, "fusion": fusion, "timing_mvs": timing_mvs,
-             "timing_stereo": timing_stereo, "train_resume_mvs": lambda c: train_resume(c, "mvs"),
-             "train_resume_stereo": lambda c: train_resume(c, "stereo")}
-    results = {}
+SECTION_FUNCTIONS: dict[str, Callable[[Context], dict]] = {
+    "stereo_fixture": stereo_fixture, "igev_mvs_fixture": igev_mvs_fixture, "precision_probe": precision_probe,
+    "fusion": fusion, "train_resume_mvs": lambda c: train_resume(c, "mvs"),
+    "train_resume_stereo": lambda c: train_resume(c, "stereo"), "timing_stereo": timing_stereo,
+    "timing_mvs": timing_mvs, "timing_fusion": timing_fusion, "timing_train_mvs": lambda c: timing_train(c, "mvs"),
+    "timing_train_stereo": lambda c: timing_train(c, "stereo")}
+
+
+class Report:
+    """``device_check.json``, rewritten atomically after every section: partial (``complete`` false,
+    ``ok`` null, what is still to run, the running section's figures so far) until :meth:`finish`."""
+
+    def __init__(self, path: Path | None, head: dict, names: list[str]):
+        self.path, self.head, self.names = path, head, list(names)
+        self.sections: dict[str, dict] = {}
+        self.running: tuple[str, dict] | None = None
+        self.start_wall, self.start_cpu = time.perf_counter(), time.process_time()
+
+    def write(self, final: dict | None = None) -> None:
+        if self.path is None:
+            return
+        from mocha_mvs.io.atomic import atomic_open
+
+        pending = [n for n in self.names if n not in self.sections]
+        body = {"format": FORMAT, "complete": final is not None, "ok": None, **self.head,
+                "seconds": round(time.perf_counter() - self.start_wall, 3),
+                "cpu_seconds": round(time.process_time() - self.start_cpu, 3), "sections_pending": pending,
+                "running": None if self.running is None else {"name": self.running[0],
+                                                              "figures_so_far": self.running[1]},
+                **(final or {}), "sections": self.sections}
+        with atomic_open(self.path, "w") as f:
+            json.dump(clean(body), f, indent=1, allow_nan=False)
+
+    def finish(self, extra: dict) -> dict:
+        """The last write: ``ok`` and the totals; returns what was written."""
+        self.running = None
+        ok = all(s["ok"] is not False for s in self.sections.values())
+        self.write({"ok": ok, **extra})
+        return {"ok": ok, "seconds": round(time.perf_counter() - self.start_wall, 3)}
+
+
+def run_sections(ctx: Context, names: list[str], limits: dict[str, float], report: Report | None = None,
+                 table: dict[str, Callable[[Context], dict]] | None = None) -> dict:
+    """Run ``names`` one after the other, each under its deadline; the report is rewritten after each
+    (and whenever a section calls ``ctx.save()``). ``table``: the section functions (tests pass their own)."""
+    table = SECTION_FUNCTIONS if table is None else table
+    report = report or Report(None, {}, names)
+    enforced = can_enforce_deadlines()
     for name in names:
+        ctx.figures = {}
+        report.running = (name, ctx.figures)
+        ctx.save = report.write
+        limit = limits.get(name)
         t0, c0 = time.perf_counter(), time.process_time()
         try:
-            res = table[name](ctx)
+            with deadline(limit):
+                res = table[name](ctx)
+        except DeadlineExceeded as e:
+            # Where it was stopped (the innermost frames): which loop or call overran.
+            res = {"ok": False, "error": str(e), "stopped_in": traceback.format_exc(limit=-5)}
         except Exception as e:  # noqa: BLE001 - one failing section must not hide the others' results
             res = {"ok": False, "error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc(limit=8)}
+        if res["ok"] is False and ctx.figures:
+            res["figures_so_far"] = clean(ctx.figures)
         # CPU seconds (all threads) beside the wall time: what a loaded machine distorts least.
         res["seconds"], res["cpu_seconds"] = round(time.perf_counter() - t0, 3), round(time.process_time() - c0, 3)
+        res["deadline_s"], res["deadline_enforced"] = limit, enforced and limit is not None
+        ctx.save = lambda: None
         _release(ctx)
-        results[name] = res
+        report.sections[name] = res
+        report.running = None
+        report.write()
         status = {True: "ok", False: "FAILED", None: "n/a"}[res["ok"]]
         print(f"{name:20s} {status:6s} {res['seconds']:8.1f} s wall {res['cpu_seconds']:8.1f} s CPU"
               + (f"  {res['error']}" if "error" in res else ""), flush=True)
-    return results
+    return report.sections
 
 
-def make_synth(root: Path) -> None:
-    """The training section's scans (:data:`SYNTH`); needs open3d and trimesh (``mocha synth``)."""
+def make_synth(root: Path, spec: dict | None = None) -> None:
+    """The training sections' scans (:data:`SYNTH`, or ``spec``); needs open3d and trimesh (``mocha synth``)."""
     from mocha_mvs.data.synthetic.generate import generate_scan
 
-    for k in range(SYNTH["num_scans"]):
-        generate_scan(root, k + 1, size=SYNTH["size"], num_views=SYNTH["num_views"], seed=SYNTH["seed"],
-                      stereo=True, write_rig=k == 0, lights=SYNTH["lights"], train_only=True)
+    spec = spec or SYNTH
+    for k in range(spec["num_scans"]):
+        generate_scan(root, k + 1, size=spec["size"], num_views=spec["num_views"], seed=spec["seed"],
+                      stereo=True, write_rig=k == 0, lights=spec["lights"], train_only=True)
+
+
+def carried(rel: PurePath) -> bool:
+    """Whether the training timings read ``rel`` (relative to a synth root): the MVS training layout's
+    ``Cameras/*.txt``, ``Rectified/`` and ``Depths_raw/``, and the stereo pairs' :data:`STEREO_FILES`."""
+    top = rel.parts[0] if rel.parts else ""
+    if top == "Cameras":
+        return len(rel.parts) == 2
+    if top in ("Rectified", "Depths_raw"):
+        return len(rel.parts) == 3
+    return top == "stereo" and len(rel.parts) == 4 and rel.name in STEREO_FILES
+
+
+def pack_scans(root: Path, archive: Path) -> int:
+    """Write the files of ``root`` that the training timings read into ``archive`` (tar.xz at preset 9:
+    its 64 MiB window also finds each stereo left image in the identical Rectified/ one)."""
+    files = [p for p in sorted(root.rglob("*")) if p.is_file() and carried(p.relative_to(root))]
+    if not files:
+        raise MochaInputError(f"{root}: no training scan files to pack")
+    tmp = archive.with_name(archive.name + ".tmp")
+    with tarfile.open(tmp, "w:xz", preset=9) as tar:
+        for p in files:
+            tar.add(p, arcname=str(p.relative_to(root)))
+    tmp.replace(archive)
+    return len(files)
+
+
+def unpack_scans(archive: Path, folder: Path) -> None:
+    with tarfile.open(archive, "r:xz") as tar:
+        tar.extractall(folder, filter="data")
 
 
 def prepare_carry(folder: Path, shared: Path) -> None:
-    """Copy what the check reads from ``shared`` into ``folder/shared`` and write ``folder/synth_tiny``."""
+    """Copy what the check reads from ``shared`` into ``folder/shared``, write ``folder/synth_tiny`` and
+    pack the training timings' scan into ``folder/synth_train.tar.xz``."""
     from mocha_mvs.testing.precision import Rig
 
     for rel in SHARED_FILES:
@@ -588,6 +1050,21 @@ def prepare_carry(folder: Path, shared: Path) -> None:
     if (folder / "synth_tiny").exists():
         shutil.rmtree(folder / "synth_tiny")
     make_synth(folder / "synth_tiny")
+    with tempfile.TemporaryDirectory(prefix="synth_train_", dir=folder) as tmp:
+        make_synth(Path(tmp), TRAIN_SYNTH)
+        pack_scans(Path(tmp), folder / TRAIN_ARCHIVE)
+
+
+def _deadline_arg(text: str) -> tuple[str, float]:
+    name, sep, value = text.partition("=")
+    try:
+        seconds = float(value)
+    except ValueError:
+        seconds = float("nan")
+    if not sep or name not in SECTIONS or not seconds > 0:
+        raise MochaInputError(f"--deadline {text}: expected SECTION=SECONDS with SECTION one of "
+                              f"{', '.join(SECTIONS)} and SECONDS > 0")
+    return name, seconds
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -600,10 +1077,14 @@ def main(argv: list[str] | None = None) -> int:
                         "when it exists, else ../shared")
     p.add_argument("--synth", type=Path, default=None,
                    help="tiny mocha-synth scans for the training sections; default .device_carry/check/synth_tiny "
-                        "when it exists, else generated into a temporary folder (needs open3d)")
-    p.add_argument("--only", nargs="+", choices=SECTIONS, help="run only these sections")
+                        "when it exists, else rendered when first needed (needs open3d)")
+    p.add_argument("--only", nargs="+", choices=SECTIONS, help="run only these sections, in this order")
+    p.add_argument("--deadline-scale", type=float, default=1.0, metavar="F",
+                   help="multiply every section's deadline by F (default 1)")
+    p.add_argument("--deadline", nargs="+", default=[], metavar="SECTION=SECONDS",
+                   help="set these sections' deadlines (after --deadline-scale)")
     p.add_argument("--prepare-carry", type=Path, metavar="DIR",
-                   help="copy what the check reads into DIR and write its tiny scans there, then exit")
+                   help="copy what the check reads into DIR and write its scans there, then exit")
     a = p.parse_args(argv)
     try:
         return _main(a)
@@ -620,33 +1101,30 @@ def _main(a: argparse.Namespace) -> int:
         return 0
     if a.out is None:
         raise MochaInputError("--out DIR is required (the folder of the JSON report)")
+    if not a.deadline_scale > 0:
+        raise MochaInputError(f"--deadline-scale {a.deadline_scale}: must be > 0")
+    limits = deadlines(a.tiny, a.deadline_scale, dict(map(_deadline_arg, a.deadline)))
     if not (shared / "reference" / "random_weights.py").is_file():
         raise MochaInputError(f"--shared {shared}: no reference/random_weights.py there (run "
                               "tools/prepare_device_carry.sh, or pass the shared/ folder)")
+    if a.synth is not None and not (a.synth / "Cameras" / "pair.txt").is_file():
+        raise MochaInputError(f"--synth {a.synth}: no Cameras/pair.txt there (not a mocha synth root)")
     device = resolve_device(a.device)
-    start = time.perf_counter()
-    with tempfile.TemporaryDirectory(prefix="device_check_synth_") as tmp:
-        if a.synth is not None and not (a.synth / "Cameras" / "pair.txt").is_file():
-            raise MochaInputError(f"--synth {a.synth}: no Cameras/pair.txt there (not a mocha synth root)")
-        synth = a.synth or (CARRY / "synth_tiny" if (CARRY / "synth_tiny").is_dir() else None)
-        if synth is None:
-            synth = Path(tmp)
-            make_synth(synth)
-        ctx = Context(device=device, tiny=a.tiny, shared=shared.resolve(), synth=synth.resolve())
+    names = list(dict.fromkeys(a.only or SECTIONS))
+    head = {"tiny": a.tiny, "device": str(device), "deadlines_s": {n: limits[n] for n in names},
+            "machine": machine(device)}
+    report = Report(a.out / REPORT, head, names)
+    report.write()  # the machine at once: a run that dies in its first section still says where it ran
+    with tempfile.TemporaryDirectory(prefix="device_check_") as tmp:
+        ctx = Context(device=device, tiny=a.tiny, shared=shared.resolve(), work=Path(tmp),
+                      synth=a.synth.resolve() if a.synth is not None else None)
         print(f"device check on {device} ({'tiny' if a.tiny else 'full'} sizes), shared {ctx.shared}", flush=True)
-        sections = run_sections(ctx, list(a.only or SECTIONS))
-    info = machine(device)
-    info["peak_rss_gib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
-    ok = all(s["ok"] is not False for s in sections.values())
-    report = {"format": FORMAT, "ok": ok, "tiny": a.tiny, "seconds": round(time.perf_counter() - start, 3),
-              "cpu_seconds": round(time.process_time(), 3), "machine": info, "sections": sections}
-    from mocha_mvs.io.atomic import atomic_open
-
-    with atomic_open(a.out / REPORT, "w") as f:
-        json.dump(clean(report), f, indent=1, allow_nan=False)
-    print(f"{'all sections passed' if ok else 'SOME SECTIONS FAILED'} in {report['seconds']:.1f} s; "
+        run_sections(ctx, names, limits, report)
+    head["machine"]["peak_rss_gib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    done = report.finish({})
+    print(f"{'all sections passed' if done['ok'] else 'SOME SECTIONS FAILED'} in {done['seconds']:.1f} s; "
           f"report {a.out / REPORT}")
-    return 0 if ok else 1
+    return 0 if done["ok"] else 1
 
 
 if __name__ == "__main__":

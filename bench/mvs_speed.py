@@ -243,8 +243,10 @@ def main() -> int:
         print(f"this machine's 3x3 384->128 conv at 288x400, {a.threads} threads: {conv:.1f} GFLOP/s", flush=True)
     peak = ceilings = None
     if not a.no_fma:
-        peak = sbs.this_cpu_peak(a.threads)
-        print(f"FP32 FMA peak with {a.threads} threads: {peak.describe()}")
+        clock = sbs.measure_clock(a.threads)  # the clock measured now, with the threads busy (stereo_speed.py)
+        peak = sbs.this_cpu_peak(a.threads, clock)
+        print(f"FP32 FMA peak with {a.threads} threads: {peak.describe()}"
+              + ("" if clock else "; the clock NOT measured (needs numba): the peak is at the stated clock"))
         pys = [sides.ours_py] + ([sides.anchor_py] if sides.code else [])
         ceilings = {py: sbs.ceiling_for(py, a.threads, a.ceiling_n)["gflops"] for py in dict.fromkeys(pys)}
         for py, g in ceilings.items():

@@ -8,7 +8,9 @@ that of the torch build a side uses):
 
 Peak FP32 FMA throughput of this CPU: ``peak_fp32_gflops`` holds the arithmetic and ``cpu_peak`` finds
 its factors in ``/proc/cpuinfo`` (and ``lscpu``'s "CPU max MHz" where there is one), saying how each
-was found and what was assumed.
+was found and what was assumed. The clock those state is nominal (a VM) or the maximum boost;
+``measure_clock`` measures the one the busy cores run at (a dependent integer chain; needs numba) and
+``this_cpu_peak(threads, clock)`` uses it.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import os
 import statistics
 import subprocess
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -137,14 +139,121 @@ def cpu_peak(cpuinfo: str, threads: int, lscpu: str = "") -> CpuPeak:
     return CpuPeak(cores=cores, ghz=mhz / 1000, fma_units=units, simd_lanes=lanes, how=how)
 
 
-def this_cpu_peak(threads: int) -> CpuPeak:
+def this_cpu_peak(threads: int, clock: dict | None = None) -> CpuPeak:
+    """This CPU's peak; with ``clock`` (:func:`measure_clock`'s result) at the measured clock instead of the
+    nominal or boost clock that /proc/cpuinfo and lscpu state."""
     with open("/proc/cpuinfo") as f:
         cpuinfo = f.read()
     try:
         lscpu = subprocess.run(["lscpu"], capture_output=True, text=True, check=False).stdout
     except OSError:
         lscpu = ""
-    return cpu_peak(cpuinfo, threads, lscpu)
+    peak = cpu_peak(cpuinfo, threads, lscpu)
+    if clock is None:
+        return peak
+    how = dict(peak.how)
+    how["clock"] = (f"measured in this run: {clock['ghz']:.3f} GHz ({clock['how']}); stated: {how['clock']}")
+    return replace(peak, ghz=clock["ghz"], how=how)
+
+
+# Each iteration of the chain below is a shift, an xor and an add, each depending on the one before: one
+# cycle of latency each on every x86 core of the last 15 years (and on Arm's big cores), whatever the
+# clock or the width of the vector units. So its time gives the clock the core runs at, boost included,
+# where /proc/cpuinfo in a VM shows only the nominal one.
+CHAIN_CYCLES = 3
+
+
+def _chains():
+    import numba
+
+    @numba.njit(nogil=True, cache=False)
+    def chain(n, x):
+        for i in range(n):
+            x = (x ^ (x >> 1)) + i
+        return x
+
+    @numba.njit(nogil=True, cache=False)
+    def chain2(n, x):  # the same chain unrolled twice: 2 x CHAIN_CYCLES an iteration if the model holds
+        for i in range(n):
+            x = (x ^ (x >> 1)) + i
+            x = (x ^ (x >> 1)) + i
+        return x
+
+    chain(16, 1)
+    chain2(16, 1)
+    return chain, chain2
+
+
+def clock_from_times(iterations: int, seconds: float, cycles_per_iteration: int = CHAIN_CYCLES) -> float:
+    """GHz of a core that ran ``iterations`` of a dependent chain of ``cycles_per_iteration`` in ``seconds``.
+
+    >>> round(clock_from_times(10**8, 0.15), 3)  # 3e8 cycles in 0.15 s
+    2.0
+    """
+    if iterations < 1 or seconds <= 0:
+        raise ValueError(f"need iterations >= 1 and seconds > 0, got {iterations}, {seconds}")
+    return iterations * cycles_per_iteration / seconds / 1e9
+
+
+def measure_clock(threads: int, seconds: float = 0.01, repeats: int = 25) -> dict | None:
+    """The clock of ``threads`` cores busy at once (as in a timed forward), or ``None`` without numba.
+
+    Calibrated: one short run sets the chain's length so that each timed run takes about ``seconds``;
+    each thread keeps its fastest of ``repeats`` short runs (a run the scheduler interrupted only looks
+    slower), and each chain's reading is the median over the threads. The twice-unrolled chain is timed
+    the same way as a check of the 3-cycle model: if the two disagree by more than 15 %, the reading says
+    so. The result (``ghz``) is the larger of the two readings. Like the
+    timings, it needs a quiet machine: a core shared with another busy process reads low, and the
+    per-thread figures in ``how`` then differ. Resolution: on a 2-vCPU KVM guest (Zen 1, 1.996 GHz
+    nominal) repeated readings spread over 1.6-2.2 GHz and the unrolled chain read 5-15 % higher, so
+    the reading tells a boost clock (3.3 GHz against 2.25 nominal is +47 %) from the nominal one, and
+    nothing finer.
+    """
+    import threading
+    import time
+
+    try:
+        chain, chain2 = _chains()
+    except ImportError:
+        return None
+
+    def best_rate(fn, n: int, cycles: int) -> float:
+        best = float("inf")
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn(n, 12345)
+            best = min(best, time.perf_counter() - t0)
+        return clock_from_times(n, best, cycles)
+
+    probe = 10**6
+    t0 = time.perf_counter()
+    chain(probe, 1)
+    n = max(probe, int(probe * seconds / max(time.perf_counter() - t0, 1e-6)))
+    results: dict[str, list[float]] = {"chain": [], "chain2": []}
+
+    def work():
+        r1, r2 = best_rate(chain, n, CHAIN_CYCLES), best_rate(chain2, n // 2, 2 * CHAIN_CYCLES)
+        results["chain"].append(r1)
+        results["chain2"].append(r2)
+
+    pool = [threading.Thread(target=work) for _ in range(max(1, threads))]
+    for t in pool:
+        t.start()
+    for t in pool:
+        t.join()
+    single, check = statistics.median(results["chain"]), statistics.median(results["chain2"])
+    agree = abs(check - single) <= 0.15 * single
+    # Contention only slows a chain down, so the larger reading is nearer the clock; and a peak from the larger
+    # clock can only understate a forward's share of it, never overstate it.
+    ghz = max(single, check)
+    per_thread = ", ".join(f"{g:.3f}" for g in results["chain"])
+    how = (f"a dependent shift-xor-add chain, {CHAIN_CYCLES} cycles an iteration, on {len(pool)} threads at once, "
+           f"best of {repeats} runs of ~{seconds:g} s each; per thread {per_thread} GHz; the chain unrolled twice "
+           f"gives {check:.3f} GHz; the larger is used")
+    if not agree:
+        how += "; they DISAGREE by > 15 %: the reading is uncertain by that much (contention, or not 3 cycles here)"
+    return {"ghz": ghz, "chain_ghz": single, "per_thread_ghz": results["chain"], "unrolled_ghz": check,
+            "agree": agree, "how": how}
 
 
 def matmul_ceiling(threads: int, n: int = 3072, repeats: int = 3) -> float:

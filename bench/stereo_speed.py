@@ -8,7 +8,9 @@ included, 320x640 input, 16 iterations, 2 CPU threads. Weights: the fixtures' re
 
 Each repeat runs in a fresh process, which reports its own peak RSS (weights included). Besides wall
 time each run reports its own CPU seconds and the CPU seconds that *other* processes used meanwhile
-(from /proc/stat), so a contended run can be recognised and left out of the median.
+(from /proc/stat), so a contended run can be recognised and left out of the median; the summary says
+how many runs each side dropped, the range of the runs kept, and calls the times a tie when the two
+sides' ranges overlap.
 
     python bench/stereo_speed.py [--size 320x640] [--iters 16] [--threads 2] [--repeat 3] [--flops]
     python bench/stereo_speed.py --official DIR [--python PY] [--ours-python PY] [--repeat 5]
@@ -22,8 +24,10 @@ and the max |difference| of the two outputs (the fixture's tolerance for ``final
 iterations; differences grow with iterations). Without the checkout it prints absolute figures only.
 
 It also prints, for each forward, the share of this CPU's FP32 FMA peak it reaches (the FLOP count
-below over the median time, against the theoretical peak from /proc/cpuinfo and against a measured
-fp32 matmul with the same threads; ``--no-fma`` skips this).
+below over the median time, against the theoretical peak at the clock measured in the run (a
+dependent integer chain on the same threads, ``sidebyside.measure_clock``; the nominal clock of
+/proc/cpuinfo where numba is missing) and against a measured fp32 matmul with the same threads;
+``--no-fma`` skips this).
 
 The anchor interpreter (timm needs torchvision, which does not import beside the project's CPU torch):
 
@@ -181,9 +185,24 @@ def _line(label: str, i: int, r: dict) -> str:
             f"({r['peak_after_model_gb']:.2f} GB before the forward)")
 
 
-def _median(runs: list[dict]) -> tuple[float, bool]:
+def _median(runs: list[dict]) -> tuple[float, list[dict], str]:
+    """Median wall time over the quiet runs, those runs, and a note saying how many were dropped as
+    contended (other processes used >= 10 % of the run's own CPU time meanwhile). With no quiet run
+    every run counts, and the note says the figure is not valid."""
     quiet = [r for r in runs if r["other_cpu_s"] < 0.1 * r["own_cpu_s"]]
-    return statistics.median(r["wall_s"] for r in (quiet or runs)), bool(quiet)
+    if not quiet:
+        return statistics.median(r["wall_s"] for r in runs), runs, "ALL RUNS CONTENDED: not a valid figure"
+    note = f"{len(quiet)} quiet runs, {len(runs) - len(quiet)} dropped as contended"
+    return statistics.median(r["wall_s"] for r in quiet), quiet, note
+
+
+def verdict(ours: list[float], anchor: list[float]) -> str:
+    """'faster' or 'slower' only when the two sides' ranges of run times do not overlap, else 'a tie'."""
+    if max(ours) < min(anchor):
+        return "ours faster (the ranges do not overlap)"
+    if min(ours) > max(anchor):
+        return "ours slower (the ranges do not overlap)"
+    return "a tie (the ranges overlap)"
 
 
 def main() -> int:
@@ -249,20 +268,20 @@ def main() -> int:
             print(f"output ours vs official (run 1): max |diff| {diff.max():.3g} px, median {np.median(diff):.3g} "
                   f"(values {b.min():.2f}..{b.max():.2f}); {verdict} the fixture's {FINAL_TOL:g} for 'final' "
                   f"at 4 iterations", flush=True)
-        medians = {}
+        medians, kept_walls = {}, {}
         for side, rs in runs.items():
             if not rs:
                 continue
-            med, quiet = _median(rs)
-            medians[side] = med
-            print(f"{side}: {sbs.side_label(rs[0])}; median wall {med:.2f} s "
-                  f"({'quiet runs' if quiet else 'ALL RUNS CONTENDED: not a valid figure'}; all: "
-                  f"{sbs.spread([r['wall_s'] for r in rs])}); peak RSS {max(r['peak_rss_gb'] for r in rs):.2f} GB",
-                  flush=True)
+            med, kept, how = _median(rs)
+            medians[side], kept_walls[side] = med, [r["wall_s"] for r in kept]
+            print(f"{side}: {sbs.side_label(rs[0])}; median wall {med:.2f} s ({how}; kept: "
+                  f"{sbs.spread(kept_walls[side])}; all: {sbs.spread([r['wall_s'] for r in rs])}); "
+                  f"peak RSS {max(r['peak_rss_gb'] for r in rs):.2f} GB", flush=True)
         if "official" in medians:
             peaks = {side: max(r["peak_rss_gb"] for r in rs) for side, rs in runs.items()}
             print(f"ratio ours/official: time {medians['ours'] / medians['official']:.3f}x, "
-                  f"peak RSS {peaks['ours'] / peaks['official']:.3f}x")
+                  f"peak RSS {peaks['ours'] / peaks['official']:.3f}x; time: "
+                  f"{verdict(kept_walls['ours'], kept_walls['official'])}")
         if not args.no_fma:
             _fma(args, ours_py, anchor_py, code, medians, inputs)
     print(f"load average after: {sbs.load1():.2f}")
@@ -271,8 +290,12 @@ def main() -> int:
 
 def _fma(args, ours_py: str, anchor_py: str, code: Path | None, medians: dict, inputs: str) -> None:
     ours = sbs.run_json(_ours_cmd(ours_py, args, ["--_count"]), env=sbs.child_env(ROOT), what="FLOP count")
-    peak = sbs.this_cpu_peak(args.threads)
-    print(f"FP32 FMA peak of this CPU with {args.threads} threads: {peak.describe()}")
+    # The clock measured now, with the threads busy as in the timed forwards: a boosting CPU's peak is
+    # above the nominal clock's (no numba: the stated clock, and the line says so).
+    clock = sbs.measure_clock(args.threads)
+    peak = sbs.this_cpu_peak(args.threads, clock)
+    print(f"FP32 FMA peak of this CPU with {args.threads} threads: {peak.describe()}"
+          + ("" if clock else "; the clock NOT measured (needs numba): the peak is at the stated clock"))
     ceilings = {py: sbs.ceiling_for(py, args.threads, args.ceiling_n)["gflops"]
                 for py in dict.fromkeys([ours_py] + ([anchor_py] if code else []))}
     for py, g in ceilings.items():

@@ -79,3 +79,34 @@ def test_older_and_narrower_units(sbs):
 def test_no_processor_entries(sbs):
     with pytest.raises(ValueError):
         sbs.cpu_peak("", threads=1)
+
+
+def test_clock_from_a_dependent_chain_is_cycles_over_seconds(sbs):
+    assert sbs.clock_from_times(10**8, 0.15) == pytest.approx(2.0)
+    assert sbs.clock_from_times(10**8, 0.1, cycles_per_iteration=6) == pytest.approx(6.0)
+    for bad in ((0, 1.0), (10, 0.0)):
+        with pytest.raises(ValueError):
+            sbs.clock_from_times(*bad)
+    runner = doctest.DocTestRunner()
+    tests = doctest.DocTestFinder().find(sbs.clock_from_times, globs=vars(sbs))
+    for t in tests:
+        runner.run(t)
+    assert tests and runner.tries > 0 and runner.failures == 0
+
+
+def test_a_measured_clock_replaces_the_stated_one_in_the_peak(sbs, monkeypatch):
+    clock = {"ghz": 3.3, "how": "a test reading"}
+    nominal = sbs.this_cpu_peak(1)
+    peak = sbs.this_cpu_peak(1, clock)
+    assert peak.ghz == 3.3 and peak.gflops == pytest.approx(nominal.gflops * 3.3 / nominal.ghz)
+    assert peak.how["clock"].startswith("measured in this run: 3.300 GHz (a test reading)")
+    assert "stated:" in peak.how["clock"]
+
+
+def test_measure_clock_reads_one_clock_per_thread(sbs):
+    pytest.importorskip("numba")
+    c = sbs.measure_clock(2, seconds=0.002, repeats=3)
+    # Only the shape and a physically possible range: the value depends on the machine and its load
+    # (a contended core reads low), which is why the benches print the per-thread figures beside it.
+    assert len(c["per_thread_ghz"]) == 2 and 0.1 < c["ghz"] < 7.0 and 0.1 < c["unrolled_ghz"] < 7.0
+    assert isinstance(c["agree"], bool) and "3 cycles an iteration" in c["how"]
