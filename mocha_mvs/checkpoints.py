@@ -1,5 +1,8 @@
-"""Checkpoints: one ``.safetensors`` file holding the weights and, in its metadata, the fully resolved
-config (JSON), the head name, a format version and provenance (git commit, torch version, source).
+"""Checkpoints: one ``.safetensors`` file holding the weights and, in its metadata, the head's resolved
+architecture config (JSON), the head name, a format version and provenance (git commit, whether the
+checkout had uncommitted changes, torch version, source). The training config is not in a training
+checkpoint's ``model.safetensors`` (it is in ``train_state.pt`` beside it); ``mocha export``
+(:mod:`mocha_mvs.export`) adds it, with the command that made the data, to the exported weights.
 
 Loading is strict: every model tensor must be present with its shape and nothing else may be in the
 file, except keys matching the explicit allow-list :data:`IGNORABLE_MISSING` (BatchNorm step counters,
@@ -13,13 +16,14 @@ import json
 import os
 import re
 import subprocess
+from dataclasses import dataclass
 
 import torch
 
 from mocha_mvs.errors import MochaFormatError, MochaInputError
 
-__all__ = ["FORMAT_VERSION", "IGNORABLE_MISSING", "save_checkpoint", "read_checkpoint", "read_pth",
-           "load_state_strict"]
+__all__ = ["FORMAT_VERSION", "IGNORABLE_MISSING", "GitState", "git_state", "save_checkpoint", "read_checkpoint",
+           "read_pth", "load_state_strict"]
 
 FORMAT_VERSION = "1"
 
@@ -27,13 +31,58 @@ FORMAT_VERSION = "1"
 IGNORABLE_MISSING: tuple[str, ...] = (r"(^|\.)num_batches_tracked$",)
 
 
-def _git_commit() -> str:
+PACKAGE_DIR = os.path.dirname(os.path.abspath(__file__))
+
+
+@dataclass(frozen=True)
+class GitState:
+    """The checkout a checkpoint is written from: ``commit`` ("unknown" outside a git checkout), its
+    top folder, and the paths ``git status`` lists (tracked changes and untracked files; ``None`` when
+    git could not tell)."""
+
+    commit: str
+    toplevel: str | None
+    changes: tuple[str, ...] | None
+
+    @property
+    def dirty(self) -> str:
+        """"true", "false" or "unknown": the metadata's spelling."""
+        if self.changes is None:
+            return "unknown"
+        return "true" if self.changes else "false"
+
+
+def _git(args: list[str], cwd: str) -> str | None:
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
-                             cwd=os.path.dirname(os.path.abspath(__file__)))
+        out = subprocess.run(["git", *args], capture_output=True, text=True, timeout=10, cwd=cwd)
     except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    return out.stdout.strip() if out.returncode == 0 else "unknown"
+        return None
+    return out.stdout if out.returncode == 0 else None
+
+
+def git_state(repo: str | os.PathLike | None = None) -> GitState:
+    """HEAD and the uncommitted changes of the checkout holding ``repo`` (default: this package's).
+
+    A commit alone does not say which code ran: the stereo model of 2026-12-17 records a commit whose
+    config was an older recipe than the one that trained it. So the changes are recorded too.
+    """
+    cwd = os.fspath(repo) if repo is not None else PACKAGE_DIR
+    commit = _git(["rev-parse", "HEAD"], cwd)
+    top = _git(["rev-parse", "--show-toplevel"], cwd)
+    # -z: paths verbatim (no quoting); untracked files count, since an uncommitted new config can train a model.
+    status = _git(["status", "--porcelain=v1", "-z", "--untracked-files=all"], cwd)
+    if commit is None or top is None or status is None:
+        return GitState("unknown" if commit is None else commit.strip(), None if top is None else top.strip(), None)
+    changes, fields, i = [], status.split("\0"), 0
+    while i < len(fields):
+        entry = fields[i]
+        i += 1
+        if len(entry) < 4:
+            continue
+        changes.append(entry[3:])
+        if entry[0] in "RC":  # a rename or copy is followed by its source path
+            i += 1
+    return GitState(commit.strip(), top.strip(), tuple(changes))
 
 
 def save_checkpoint(path: str | os.PathLike, state: dict[str, torch.Tensor], head: str, config: dict,
@@ -43,11 +92,13 @@ def save_checkpoint(path: str | os.PathLike, state: dict[str, torch.Tensor], hea
 
     from mocha_mvs.io.atomic import atomic_write_bytes
 
+    git = git_state()
     meta = {
         "mocha.format": FORMAT_VERSION,
         "mocha.head": head,
         "mocha.config": json.dumps(config, sort_keys=True),
-        "mocha.git": _git_commit(),
+        "mocha.git": git.commit,
+        "mocha.git_dirty": git.dirty,
         "mocha.torch": torch.__version__,
         "mocha.source": source,
     }

@@ -30,6 +30,7 @@ COMMANDS: dict[str, str] = {
     "eth3d": "eth3d",
     "synth": "synth",
     "train": "train",
+    "export": "export",
     "demo": "demo",
 }
 

@@ -181,6 +181,7 @@ def run_mvs_demo(out: str | os.PathLike, weights: str = "mvs-tiny-synth", size: 
     from mocha_mvs import zoo
     from mocha_mvs.data.synthetic.generate import generate_scan
     from mocha_mvs.evaluation.dtu import evaluate_ply, load_dtu_ground_truth
+    from mocha_mvs.evaluation.naming import DEFAULT_METHOD, official_name
     from mocha_mvs.evaluation.report import write_error_plys, write_results
     from mocha_mvs.fusion.config import FusionConfig
     from mocha_mvs.fusion.fuse import console_log, fuse_to_ply
@@ -200,7 +201,7 @@ def run_mvs_demo(out: str | os.PathLike, weights: str = "mvs-tiny-synth", size: 
     with atomic_open(out / _MARKER, "w") as f:  # marks the folder as ours before anything else is written
         json.dump({"status": "running", "weights": weights, "seed": seed}, f)
     data, scan_dir, mvs_dir, eval_dir = out / "data", out / "data" / f"scan{DEMO_SCAN}", out / "mvs", out / "eval"
-    fused = out / f"mocha{DEMO_SCAN:03d}_l3.ply"
+    fused = out / official_name(DEFAULT_METHOD, DEMO_SCAN)
     seconds: dict[str, float] = {}
     t_all = time.perf_counter()
     with open(out / "demo.log", "w") as log:
@@ -232,7 +233,7 @@ def run_mvs_demo(out: str | os.PathLike, weights: str = "mvs-tiny-synth", size: 
         t0 = time.perf_counter()
         gt_eval = load_dtu_ground_truth(data, DEMO_SCAN)
         result = evaluate_ply(fused, gt_eval, seed=0, return_distances=True)
-        acc_ply, comp_ply = write_error_plys(eval_dir, result, gt_eval.stl, "mocha")
+        acc_ply, comp_ply = write_error_plys(eval_dir, result, gt_eval.stl, DEFAULT_METHOD)
         write_results(eval_dir, [result.without_arrays()], {"weights": weights, "seed": seed})
         seconds["eval"] = time.perf_counter() - t0
         say(f"fuse   {seconds['fuse']:6.1f} s  {result.n_in} points -> {fused}")

@@ -58,6 +58,7 @@ class MVSRun:
         views: views per depth map (reference + sources).
         iters: update iterations run.
         device, precision: where and in what autocast precision the network ran.
+        iters_from_checkpoint: ``iters`` is the checkpoint's ``config.iters`` (none was given).
     """
 
     out: str | os.PathLike
@@ -68,24 +69,37 @@ class MVSRun:
     iters: int = 0
     device: str = "cpu"
     precision: str = "fp32"
+    iters_from_checkpoint: bool = False
 
     def summary(self) -> str:
         """One line for the user (``mocha mvs`` prints it)."""
         return (f"{self.out}: {len(self.written)} depth maps at {self.size[0]}x{self.size[1]} ({self.views} views, "
-                f"{self.iters} iterations, {self.device} {self.precision}), {len(self.skipped)} already done")
+                f"{iters_text(self.iters, self.iters_from_checkpoint)}, {self.device} {self.precision}), "
+                f"{len(self.skipped)} already done")
 
 
 @dataclass
 class StereoRun:
     """What :func:`run_stereo` computed: ``H x W`` float32 disparity (pixels, left-referenced), the
-    iterations run, the forward's wall time (seconds, the copy back included), and where and in what
-    autocast precision it ran."""
+    iterations run (``iters_from_checkpoint``: the checkpoint's ``config.iters``, none was given), the
+    forward's wall time (seconds, the copy back included), and where and in what autocast precision it ran."""
 
     disparity: np.ndarray
     iters: int
     seconds: float
     device: str = "cpu"
     precision: str = "fp32"
+    iters_from_checkpoint: bool = False
+
+    def iters_text(self) -> str:
+        """``"8 iterations (the checkpoint's config.iters)"``, or ``"8 iterations"`` when they were given."""
+        return iters_text(self.iters, self.iters_from_checkpoint)
+
+
+def iters_text(iters: int, from_checkpoint: bool) -> str:
+    """The iterations for a summary line, saying where the number comes from when it was not given:
+    the CLI's help cannot quote it, since each checkpoint has its own."""
+    return f"{iters} iterations" + (" (the checkpoint's config.iters)" if from_checkpoint else "")
 
 
 def mvs_output_paths(out: str | os.PathLike, view: int) -> dict[str, str]:
@@ -210,10 +224,11 @@ def run_mvs(model, scan, out: str | os.PathLike, *, views: int = 5, iters: int |
     first = layout.images[dataset.metas[0][1]]
     w0, h0 = read_size(first)
     dataset.image_size = target_size(w0, h0, image_size, max_size, first)
+    from_checkpoint = iters is None
     iters = resolve_iters(model.config, iters)
 
     run = MVSRun(out=out, size=dataset.image_size or (w0, h0), views=views, iters=iters, device=str(device),
-                 precision=precision)
+                 precision=precision, iters_from_checkpoint=from_checkpoint)
     todo = []  # dataset indices
     for i, (_, ref, _) in enumerate(dataset.metas):
         if all(os.path.isfile(p) for p in mvs_output_paths(out, ref).values()):
@@ -291,6 +306,7 @@ def run_stereo(model, left, right, *, iters: int | None = None, device: str | to
         raise MochaInputError(f"{left_name} is {left.shape[1]}x{left.shape[0]} but {right_name} is "
                               f"{right.shape[1]}x{right.shape[0]}; a rectified pair has one size")
     model, device = _model(model, "mocha_stereo", device)
+    from_checkpoint = iters is None
     iters = resolve_iters(model.config, iters)
 
     def to_tensor(a: np.ndarray) -> torch.Tensor:  # H x W x 3 -> 1 x 3 x H x W
@@ -300,4 +316,4 @@ def run_stereo(model, left, right, *, iters: int | None = None, device: str | to
     with torch.inference_mode(), cudnn_benchmark(device, enabled=benchmark), autocast_context(precision, device):
         disp = model(to_tensor(left), to_tensor(right), iters=iters).estimate[0, 0].float().cpu().numpy()
     return StereoRun(disparity=disp, iters=iters, seconds=time.perf_counter() - t0, device=str(device),
-                     precision=precision)
+                     precision=precision, iters_from_checkpoint=from_checkpoint)

@@ -1,9 +1,12 @@
 """Bundled models, found by name: ``mocha_mvs.api.load_model("mvs-tiny-synth")``, ``load_model("stereo-tiny-synth")``.
 
 The weights ship with the package under ``mocha_mvs/weights/{name}.safetensors`` (package data, each a
-few MB). They are ordinary mocha checkpoints written by ``mocha train`` (the config that trained them
-is embedded and also committed as ``configs/zoo/*.yaml``; the commands are ``tools/train_zoo.sh``; the
-training log is summarised in ``docs/TRAINING.md``). They were trained on ``mocha synth`` scenes only,
+few MB). They are ordinary mocha checkpoints written by ``mocha train``: each embeds the head's
+architecture config and the git commit, not the training config, which is committed as
+``configs/zoo/*.yaml`` (the stereo file's recorded commit predates its recipe: docs/TRAINING.md, "What the
+files record"). Weights exported from now on by ``mocha export`` (:mod:`mocha_mvs.export`) also embed the
+training config and the data command. The commands are ``tools/train_zoo.sh``; the training log is
+summarised in ``docs/TRAINING.md``. They were trained on ``mocha synth`` scenes only,
 so they are small demonstration models, not the published MoCha-Stereo / IGEV-MVS weights (those run
 through ``mocha convert``).
 

@@ -1,10 +1,12 @@
 """Issue 17, BlendedMVS: the reader on a `mocha synth --layout blendedmvs` replica, an instant fine-tuning
 run from the bundled model on it, and the bad inputs that must fail in one line naming the file.
 
-* the replica has the official layout (lists with CRLF, 24-hex PIDs, 4-value depth lines, masked images
-  beside the blended ones) and GT whose depths and translations share one unit;
-* items follow the schema, take each reference's depth range from its cam file, mask the pixels outside
-  it, rescale each scan to DEPTH_MIN = 100 and draw views exactly as the DTU reader does;
+* the replica has the official layout (the first release's lists, CRLF; 24-hex PIDs, 4-value depth lines, masked images
+  beside the blended ones) and GT whose depths and translations share one unit; the current release's
+  list names are found too;
+* items follow the schema, take each reference's depth range from its cam file (first and last number),
+  mask the pixels outside it (ends included), rescale each scan to DEPTH_MIN = 100 and draw views exactly
+  as the DTU reader does;
 * `mocha train --config configs/instant/blendedmvs.yaml` fine-tunes end to end;
 * a missing list file, a depth map of the wrong size, a 2-value depth line: exit 2, one line, the file named.
 """
@@ -163,6 +165,56 @@ def test_list_files_crlf_blank_lines_and_configurable_paths(replica, tmp_path, m
     twice.write_text(f"{train[0]}\n{train[0]}\n")
     with pytest.raises(MochaFormatError, match="twice.txt, line 2: PID .* is listed twice"):
         read_scan_list(twice)
+
+
+def test_validity_takes_both_ends_of_the_cam_line_inclusive_and_not_min_plus_interval_times_num(copy):
+    """The rule of IGEV-MVS's and IterMVS's current readers: DEPTH_MIN <= d <= DEPTH_MAX, the first and
+    last numbers of the line. The line below has MIN + INTERVAL x NUM = 2.6, not 6: the far end is 6."""
+    train, _ = _lists(copy)
+    pid, ref = train[0], 0
+    cam_file = BL.cam_path(copy, pid, ref)
+    lines = cam_file.read_text().splitlines()
+    lines[-1] = "2.5 0.01 10 6.0"  # 2.5 and 6.0 are exact in float32, so the file's float32 map can hit them
+    cam_file.write_text("\n".join(lines) + "\n")
+    f32 = np.float32
+    row = np.array([np.nextafter(f32(2.5), f32(0)), 2.5, 4.0, 6.0, np.nextafter(f32(6.0), f32(7)), 0.0, np.nan,
+                    np.inf, -4.0], dtype=np.float32)
+    want = np.array([False, True, True, True, False, False, False, False, False])
+    depth = np.full((H, W), 4.0, dtype=np.float32)
+    depth[0, :len(row)] = row
+    write_pfm(BL.depth_path(copy, pid, ref), depth)
+    ds = BlendedMVSDataset(root=copy, scans=[pid], num_views=3, robust=False,
+                           layout=BlendedMVSLayout(image_size=(W, H), scale_to=0.0))
+    index = next(i for i, (_, r, _) in enumerate(ds.metas) if r == ref)
+    item = ds[index]
+    assert (float(item["depth_min"]), float(item["depth_max"])) == (2.5, 6.0)
+    mask = item["mask"][0].numpy()
+    np.testing.assert_array_equal(mask[0, :len(row)], want)
+    assert mask[1:].all() and mask[0, len(row):].all()
+    np.testing.assert_array_equal(item["depth"][0].numpy()[0, :len(row)], np.where(want, row, 0))
+
+
+def test_the_current_release_list_names_are_found_and_named_in_the_error(copy, tmp_path, capsys):
+    train, val = _lists(copy)
+    # The current YoYo000/BlendedMVS lists: the training list renamed (LF line ends), the validation
+    # list in project_lists/ (still CRLF).
+    (copy / "training_list.txt").unlink()
+    (copy / "BlendedMVS_training.txt").write_text("".join(f"{p}\n" for p in train))
+    (copy / "project_lists").mkdir()
+    (copy / "validation_list.txt").rename(copy / "project_lists" / "validation_list.txt")
+    found = find_scan_list(copy, "training_list.txt", "training list")
+    assert found == str(copy / "BlendedMVS_training.txt") and read_scan_list(found) == train
+    found = find_scan_list(copy, "validation_list.txt", "validation list")
+    assert found == str(copy / "project_lists" / "validation_list.txt") and read_scan_list(found) == val
+    (copy / "BlendedMVS_training.txt").unlink()
+    with pytest.raises(MochaInputError) as err:
+        find_scan_list(copy, "training_list.txt", "training list")
+    assert str(err.value) == (f"{copy / 'training_list.txt'}: training list not found (nor "
+                              f"{copy / 'BlendedMVS_training.txt'}, {copy / 'project_lists/BlendedMVS_training.txt'})")
+    assert "BlendedMVS_training.txt" in _train_fails(capsys, copy, tmp_path / "run")
+    # A list named in the config is looked for under that name only.
+    with pytest.raises(MochaInputError, match=r"mine\.txt: training list not found$"):
+        find_scan_list(copy, "mine.txt", "training list")
 
 
 def test_a_view_without_a_usable_depth_range_is_left_out(copy):

@@ -133,3 +133,11 @@ def test_stereo_end_to_end_on_a_synthetic_scan(cb, synth_root, capsys):
     assert all(math.isfinite(pooled[k]) for k in ("epe", "bad_1.0", "bad_2.0", "bad_3.0", "density"))
     assert pooled["n_valid"] == sum(r["n_valid"] for r in result["rows"])
     assert all(r["max_disp"] % 16 == 0 and r["max_disp"] > r["gt_max"] for r in result["rows"])
+    # What StereoSGBM reaches on these four 96x64 pairs (measured 2026-12-21: pooled EPE 0.255 px, bad-2
+    # 0.39 %, density 78.0 %; per pair EPE 0.20-0.37 px, density 64-82 %), with a stated margin: twice the
+    # measured error (bad-2 five times: it counts ~90 of 23,600 pixels, so a few pixels move it), density 13
+    # points lower. SGBM runs in integers, so other CPUs should agree closely; the margin is for OpenCV versions.
+    assert pooled["epe"] <= 0.5, pooled
+    assert pooled["bad_2.0"] <= 2.0, pooled
+    assert pooled["density"] >= 65.0, pooled
+    assert all(r["epe"] <= 0.75 for r in result["rows"]), result["rows"]

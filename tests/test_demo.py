@@ -14,8 +14,15 @@ from mocha_mvs.io.cams import CamFile
 ROOT = Path(__file__).resolve().parents[1]
 
 # What the committed mvs-tiny-synth reaches on the held-out test scan below (docs/TRAINING.md), with a
-# margin: a regression guard, not a claim of quality.
+# margin: a regression guard on CI's smaller setup (6 views x 4), not the claim, which the slow test holds.
 DEMO_OVERALL_CEILING_MM = 2.5  # measured 2.123 mm at 6 views x 4, 640x512 (2026-12-17, the committed weights)
+# docs/TRAINING.md's targets ("What the bundled models reach"), on the setup they are claimed for: the default
+# `mocha demo` (seed 9001, 640x512, 10 views, 5 per depth map). The targets themselves, not the measured
+# figures: measured 1.662 mm overall and 0.88 mm / 88.5 % (2026-12-17), so each holds with a margin.
+TARGET_OVERALL_MM = 2.0
+TARGET_DEPTH_MEDIAN_MM = 2.0
+TARGET_PCT_4MM = 70.0
+TARGET_WALL_S = 300.0  # measured 51 s quiet, 231 s at load 4-5 (docs/BENCHMARKS.md)
 # bad-2 (%) of the committed stereo weights on Motorcycle, plus a margin: measured 21.9 % (2026-12-17;
 # StereoSGBM 9.3 %, the model of 2026-12-13 77.2 %).
 STEREO_DEMO_BAD2_CEILING = 24.0
@@ -152,6 +159,8 @@ def test_mocha_demo_end_to_end(tmp_path, capsys):
         assert np.isfinite(doc[key]) and doc[key] > 0
     assert doc["overall"] == pytest.approx((doc["acc"] + doc["comp"]) / 2)
     assert doc["overall"] <= DEMO_OVERALL_CEILING_MM
+    # The depth target holds on this smaller setup too (measured 0.93 mm, so the margin is 2x).
+    assert doc["depth"]["median_err_mm"] <= TARGET_DEPTH_MEDIAN_MM
     assert set(doc["seconds"]) >= {"synth", "mvs", "fuse", "eval", "figure", "total"}
     for v in range(6):
         assert (out / "mvs" / "depth_png" / f"{v:08d}.png").is_file()
@@ -163,6 +172,25 @@ def test_mocha_demo_end_to_end(tmp_path, capsys):
 
     assert len(read_ply(doc["files"]["fused"]).xyz) == doc["n_points"] > 0
     assert read_image(doc["files"]["summary"]).shape[1] >= 3 * 640  # three 640x512 tiles a row, not upscaled
+
+
+@pytest.mark.slow
+def test_mocha_demo_meets_the_documented_targets_on_the_documented_setup(tmp_path, capsys):
+    """docs/TRAINING.md's demo rows, as claimed: the default demo, every target asserted (about a minute
+    on 2 quiet cores, so not in CI; docs/TRAINING.md says when it last ran and what it gave)."""
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--threads", "2"]) == 0
+    print(capsys.readouterr().out)
+    doc = json.loads((out / "demo.json").read_text())
+    assert doc["seed"] == 9001 and doc["weights"] == "mvs-tiny-synth"
+    assert len(os.listdir(out / "mvs" / "depth_est")) == 10
+    depth = doc["depth"]
+    print(f"overall {doc['overall']:.3f} mm, depth median {depth['median_err_mm']:.3f} mm, "
+          f"{depth['pct_4mm']:.1f} % < 4 mm, {doc['seconds']['total']:.1f} s")
+    assert doc["overall"] <= TARGET_OVERALL_MM
+    assert depth["median_err_mm"] <= TARGET_DEPTH_MEDIAN_MM
+    assert depth["pct_4mm"] >= TARGET_PCT_4MM
+    assert doc["seconds"]["total"] <= TARGET_WALL_S
 
 
 def test_a_previous_demo_folder_is_cleared_for_a_rerun(tmp_path):

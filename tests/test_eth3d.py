@@ -97,7 +97,9 @@ def test_run_eth3d_imports_runs_and_fuses_in_the_models_metres(replica, ran):
     cloud = read_ply(paths["ply"])
     gt = read_ply(replica / SCENE / "dslr_scan_eval" / "scan1.ply").xyz
     dist, _ = cKDTree(gt).query(cloud.xyz)
-    assert np.median(dist) < 0.015  # metres: in the COLMAP model's frame and unit, as the evaluation compares
+    # Metres: in the COLMAP model's frame and unit, as the evaluation compares. Measured 2026-12-21: median
+    # 6.6 mm (docs/DATASETS.md); the bound is 1.5x that, for other CPUs' rounding and borderline pixels.
+    assert np.median(dist) < 0.010
     runtime = Path(paths["txt"]).read_text()
     assert runtime.startswith("runtime ") and runtime.endswith("\n")
     stages = json.loads(Path(paths["times"]).read_text())

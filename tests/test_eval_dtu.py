@@ -374,7 +374,7 @@ def test_bad_arguments_are_clear(tmp_path, capsys):
     np.save(tmp_path / "short.npy", np.arange(3))
     cases = [
         (["--pred", str(pred), "--scans", "1", "4"], "one PLY is one scan"),
-        (["--pred", str(tmp_path), "--scans", "2"], "no reconstruction for scan 2 (looked for mvsnet002_l3.ply"),
+        (["--pred", str(tmp_path), "--scans", "2"], "no reconstruction for scan 2 (looked for mocha002_l3.ply"),
         (["--pred", str(pred), "--scans", "1", "--perm", str(tmp_path / "nope.mat")], "nope.mat: permutation file"),
         (["--pred", str(pred), "--scans", "1", "--perm", str(tmp_path / "short.npy")],
          "short.npy: the permutation has 3 entries but the point cloud has 32000 points"),

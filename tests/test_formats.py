@@ -364,3 +364,52 @@ def test_scan_rejects_missing_image(tmp_path):
     os.remove(scan / "images" / "00000002.png")
     with pytest.raises(MochaInputError, match=r"views \[2\] have no image"):
         find_scan(scan)
+
+
+# ---- COLMAP text model: the last image's POINTS2D line ---------------------------------------------------
+
+_COLMAP_IMAGES = ("# IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n"
+                  "1 1 0 0 0 0 0 1 1 a.png\n"
+                  "10.5 20.25 -1 30 40 7\n"
+                  "2 0.7071067811865476 0 0.7071067811865476 0 0.5 0 2 1 b.png\n")
+
+
+def _colmap_text_model(folder: Path, images: str) -> Path:
+    folder.mkdir(parents=True)
+    (folder / "cameras.txt").write_text("1 PINHOLE 64 48 50 50 32 24\n")
+    (folder / "images.txt").write_text(images)
+    (folder / "points3D.txt").write_text("7 0 0 5 255 255 255 0.5 1 1\n")
+    return folder
+
+
+def test_colmap_text_images_whose_last_image_has_no_points2d_line(tmp_path):
+    from mocha_mvs.io.colmap import read_colmap_model
+
+    # The file ends right after image 2's line; the explicit form has its empty POINTS2D line.
+    cut = read_colmap_model(_colmap_text_model(tmp_path / "cut", _COLMAP_IMAGES))
+    full = read_colmap_model(_colmap_text_model(tmp_path / "full", _COLMAP_IMAGES + "\n"))
+    assert list(cut.images) == list(full.images) == [1, 2]
+    for iid, im in full.images.items():
+        got = cut.images[iid]
+        assert (got.name, got.camera_id) == (im.name, im.camera_id)
+        np.testing.assert_array_equal(got.cam_T_world, im.cam_T_world)
+        np.testing.assert_array_equal(got.xys, im.xys)
+        np.testing.assert_array_equal(got.point3d_ids, im.point3d_ids)
+    assert cut.images[2].xys.shape == (0, 2) and cut.images[2].point3d_ids.size == 0
+    np.testing.assert_array_equal(cut.images[1].xys, [[10.5, 20.25], [30, 40]])
+    assert cut.images[1].point3d_ids.tolist() == [-1, 7]
+
+
+def test_pycolmap_reads_the_same_file_without_error(tmp_path):
+    # COLMAP's own reader is the reference for what the file may look like: it must not refuse it
+    # either. (Its C++ reader keeps only the images whose POINTS2D line it found; ours keeps image 2
+    # with no points, a superset with the same poses.)
+    pycolmap = pytest.importorskip("pycolmap")
+    from mocha_mvs.io.colmap import read_colmap_model
+
+    folder = _colmap_text_model(tmp_path / "cut", _COLMAP_IMAGES)
+    rec = pycolmap.Reconstruction(str(folder))
+    ours = read_colmap_model(folder)
+    assert 1 in rec.images and set(rec.images) <= set(ours.images)
+    for iid, im in rec.images.items():
+        np.testing.assert_allclose(im.cam_from_world().matrix(), ours.images[iid].cam_T_world[:3], atol=1e-12)

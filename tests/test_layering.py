@@ -1,8 +1,8 @@
 """The layers of docs/ARCHITECTURE.md, checked on the source with ``ast`` (nothing is imported):
 ``mocha_core`` is pure blocks (no ``mocha_mvs``, no file I/O), the library never reaches up into the
-CLI (``mocha_mvs.commands``), and the modules of the two packages import each other without a cycle.
-Also: each head's default number of iterations is written once, in its config, and the CLI's help
-quotes it."""
+CLI (``mocha_mvs.commands``), the modules of the two packages import each other without a cycle, and
+what the GPU machine lacks (plyfile, open3d, trimesh, pycolmap) is imported inside functions. Also:
+each head's default number of iterations is written once, in its config, and the CLI's help names it."""
 
 from __future__ import annotations
 
@@ -180,6 +180,36 @@ def test_the_commands_rule_catches_dynamic_imports():
     assert len(_uses_commands("mocha_mvs.x", ROOT / "mocha_mvs" / "x.py", tree)) == 1
 
 
+# ---- what the GPU machine lacks is imported where it is used --------------------------------------
+
+# Not on the GPU machine (tools/prepare_device_carry.sh): imported inside the functions that need them,
+# so that importing a module never needs them. The exception is `mocha synth`'s renderer, which never runs
+# there; that nothing the GPU machine runs imports the renderer is checked by importing, in a subprocess
+# without the four (tests/test_gpu_machine_imports.py).
+GPU_MACHINE_LACKS = ("plyfile", "open3d", "trimesh", "pycolmap")
+RENDERER = ("mocha_mvs.data.synthetic.render", "mocha_mvs.data.synthetic.scene")
+
+
+def _module_level_uses(sources: dict[str, tuple[Path, ast.Module]]) -> list[str]:
+    return [f"{path.relative_to(ROOT)}:{line} imports {name}" for module, (path, tree) in sources.items()
+            if module not in RENDERER
+            for name, line in _imports(module, path, tree, top_level_only=True) if _matches(name, GPU_MACHINE_LACKS)]
+
+
+def test_what_the_gpu_machine_lacks_is_imported_inside_functions():
+    sources = {**CORE, **_sources("mocha_mvs", "tools/summarise_training.py", "tools/pack_scans.py")}
+    assert set(RENDERER) <= set(sources)
+    bad = _module_level_uses(sources)
+    assert not bad, ("the GPU machine has no " + ", ".join(GPU_MACHINE_LACKS) + ": import them in the function "
+                     "that needs them:\n" + "\n".join(bad))
+
+
+def test_the_gpu_machine_rule_catches_a_module_level_import():
+    tree = ast.parse("import plyfile\nfrom open3d import geometry\ndef f():\n    import trimesh\n")
+    assert _module_level_uses({"m": (ROOT / "m.py", tree)}) == ["m.py:1 imports plyfile", "m.py:2 imports open3d",
+                                                                 "m.py:2 imports open3d.geometry"]
+
+
 # ---- no import cycles ------------------------------------------------------------------------------
 
 def _import_graph() -> dict[str, set[str]]:
@@ -244,17 +274,16 @@ def test_api_depends_on_zoo_not_the_reverse():
 
 # ---- one default for iters -------------------------------------------------------------------------
 
-@pytest.mark.parametrize("command, config", [("mvs", "MVSConfig"), ("stereo", "StereoConfig")])
-def test_iters_help_quotes_the_head_config(command, config):
-    import importlib
-
+@pytest.mark.parametrize("command", ["mvs", "stereo", "reconstruct"])
+def test_iters_help_names_the_checkpoints_config_and_no_number(command):
     from mocha_mvs.cli import build_parser
 
-    cls = getattr(importlib.import_module(f"mocha_mvs.{command}"), config)
     sub = next(a for a in build_parser()._actions if a.dest == "command").choices[command]
     iters = next(a for a in sub._actions if a.dest == "iters")
     assert iters.default is None  # None: the checkpoint's config.iters, resolved by mocha_mvs.config.resolve_iters
-    assert iters.help == f"update iterations (default: the checkpoint's, {cls.iters})"
+    # A number here would be wrong for some checkpoint (the bundled mvs-tiny-synth runs 8, MVSConfig says 32);
+    # the run's summary line prints the value used (tests/test_flags_defaults.py).
+    assert "the checkpoint's config.iters" in iters.help and not any(c.isdigit() for c in iters.help)
 
 
 def test_convert_help_quotes_both_head_configs():

@@ -92,8 +92,10 @@ def test_run_mvs_takes_a_loaded_model_and_a_layout(scan, weights, tmp_path):
     assert (run.written, run.skipped, run.size, run.iters) == ([23], [], (128, 96), 1)
     again = run_mvs(model, layout, tmp_path / "o", ref_views=[23], image_size=(128, 96), views=3)
     assert (again.written, again.skipped, again.iters) == ([], [23], model.config.iters)
+    # No --iters: the summary says the number is the checkpoint's, which the CLI's help cannot quote.
     assert again.summary() == f"{tmp_path / 'o'}: 0 depth maps at 128x96 (3 views, {model.config.iters} " \
-                              "iterations, cpu fp32), 1 already done"
+                              "iterations (the checkpoint's config.iters), cpu fp32), 1 already done"
+    assert "1 iterations, cpu" in run.summary()
 
 
 def test_mvs_errors(scan, weights, tmp_path, capsys):

@@ -5,8 +5,9 @@
   inside the object masks of the 45 views that took no part in the reconstruction.
 * Stereo: ``stereo-tiny-synth`` on the four Middlebury v2 pairs, bad-2 per pair beside StereoSGBM.
 
-The floors and ceilings below are what the committed weights reach (measured, see docs/TRAINING.md),
-with a small margin; they guard against regressions of the pipeline, not a claim of quality.
+The mask-share floor is docs/TRAINING.md's target for this setup; the bad-2 ceilings are what the
+committed weights reach (measured, see docs/TRAINING.md) with a small margin: they guard against
+regressions of the pipeline, not a claim of quality.
 """
 
 import shutil
@@ -28,8 +29,10 @@ MIDDLEBURY = SHARED / "data" / "middlebury_v2_4pairs"
 # Fusion reads the cameras mocha mvs wrote at the depth maps' 384x288 (DEPTHS/cams).
 VIEWS = [0, 1, 9, 10]
 
-# Measured with the committed weights (docs/TRAINING.md); a floor a little below, never above.
-MASK_SHARE_FLOOR = 84.0  # measured 85.6 % (2026-12-17, the committed weights); old model 63.4 %, a plane 48.3 %
+# docs/TRAINING.md's target for this setup, as claimed (>= 85 %), not a floor below it. Measured 85.6 %
+# (2026-12-17, the committed weights; old model 63.4 %, a plane 48.3 %): the margin is only 0.6 points
+# (~800 of 138,335 points), which float rounding on another CPU moves by far less; a miss is a missed target.
+MASK_SHARE_FLOOR = 85.0
 # bad-2 (%) the committed stereo weights reach per pair, plus a margin; StereoSGBM is printed beside.
 # Measured 2026-12-17 (the committed weights): cones 17.8, teddy 22.7, tsukuba 7.1, venus 5.0 (StereoSGBM
 # 11.2, 14.3, 4.0, 1.3); the model of 2026-12-13 reached 44.1, 74.3, 95.5, 96.1.

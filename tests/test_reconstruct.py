@@ -37,6 +37,16 @@ def test_reconstruct_runs_every_stage_then_skips_them(tmp_path, monkeypatch):
     assert len(cloud) == res.num_points > 100
     scale = np.load(dh.DTU / "cameras_sphere.npz")["scale_mat_0"]  # the object's bounding sphere (mm)
     assert np.median(np.linalg.norm(cloud.xyz - scale[:3, 3], axis=1)) < scale[0, 0]
+    # On the object, not merely in its sphere: the share of fused points inside the masks of all 45 views
+    # that took no part (tests/test_real_data.py's figure). Measured 2026-12-21: 79.1 % of 129 points (the
+    # 128 px run keeps few); the floor is 14 points lower (one point is 0.8 %), still far above the 48 % of
+    # a plane through the object (tests/test_real_data.py), so a cloud off the object fails.
+    from mocha_mvs.demo import mask_share
+
+    others = [v for v in range(49) if v not in VIEWS]
+    cams, masks = dh.cams(), dh.masks()
+    share = mask_share(cloud.xyz, [cams[v] for v in others], [masks[v] for v in others])
+    assert share["points_inside_all"] >= 65.0, share
     mesh = read_ply(paths["mesh"])
     assert mesh.faces is not None and len(mesh.faces) > 100
     mtime = os.path.getmtime(paths["fused"])

@@ -1,7 +1,8 @@
 """Issue 17, Tanks and Temples: ``mocha synth --layout tnt`` writes the MVSNet-preprocessed layout with exact GT,
 and ``mocha tnt`` (``tools/run_tnt.sh``) runs it: per-view depth ranges from the cam files, images resized to
 a multiple of 32 with K scaled, fusion with the per-scene settings of ``configs/datasets/tnt.yaml``, and the
-leaderboard's ``{Scene}.ply`` and ``{Scene}.log``; finished scenes are skipped.
+leaderboard's ``{Scene}.ply`` and ``{Scene}.log`` (one entry per image, as the toolbox reads it, also when
+a cam file is missing); finished scenes are skipped.
 
 The replica is tiny (192x108 frames, 5-6 views) and the model the bundled ``mvs-tiny-synth``, so each test
 takes seconds; the settings of the real run are the config's, as they are (only the image size, the views
@@ -104,7 +105,10 @@ def test_run_tnt_writes_the_cloud_and_the_log_of_the_cam_files(replica, ran):
         assert len(cloud) > 100 and cloud.rgb is not None
         gt = read_ply(replica / split / name / "ground_truth" / f"{name}.ply").xyz
         dist, _ = cKDTree(gt).query(cloud.xyz)
-        assert np.median(dist) < 0.015  # metres: the scene is ~0.7 m away, its GT points ~8 mm apart
+        # Metres: the scene is ~0.7 m away, its GT points ~8 mm apart. Measured 2026-12-21: medians 4.0 mm
+        # (Family) and 3.8 mm (Auditorium), as docs/DATASETS.md says; the bound is twice that, for other CPUs'
+        # rounding and the fusion thresholds' borderline pixels.
+        assert np.median(dist) < 0.008
         # The depth maps: at the resized size, with each view's own range from the cam file the split uses.
         cam_dir = layout_tnt.short_range_cam_dir(replica, name) if split == "intermediate" else \
             replica / split / name / "cams"
@@ -243,6 +247,66 @@ def test_the_config_lists_the_real_scenes_with_their_published_settings():
     assert [(s.split, s.name) for s in cfg.scenes] == list(layout_tnt.TNT_SCENES)
     assert cfg.image_size == (1920, 1024) and cfg.views == 7 and "IterMVS" in cfg.source
     assert {s.name: s.min_views for s in cfg.scenes}["Francis"] == 6 and cfg.fusion.mode == "normal"
+
+
+def _toolbox_read_log(path: Path) -> list[tuple[tuple[int, ...], np.ndarray]]:
+    """The T&T toolbox's reading of a log, written here from its format and independent of
+    mocha_mvs.io.trajectory: entries in file order, each a line of three integers and four rows of a
+    4x4 matrix. The toolbox pairs entry k with image k by position; the metadata is not consulted."""
+    lines = path.read_text().splitlines()
+    assert len(lines) % 5 == 0, "five lines per entry, no blank lines"
+    entries = []
+    for k in range(0, len(lines), 5):
+        meta = tuple(int(t) for t in lines[k].split())
+        matrix = np.array([[float(t) for t in lines[k + 1 + r].split()] for r in range(4)])
+        assert len(meta) == 3 and matrix.shape == (4, 4)
+        entries.append((meta, matrix))
+    return entries
+
+
+def _gapped_scene(replica: Path, tmp_path: Path, drop: int, *, image_too: bool) -> Path:
+    """A copy of the Auditorium replica whose view ``drop`` has no cam file (and, with ``image_too``, no
+    image), taken out of pair.txt so that the scan itself stays valid."""
+    from mocha_mvs.io.pairs import ViewPairs, read_pair, write_pair
+
+    root = tmp_path / "root"
+    scene = Path(shutil.copytree(replica / "advanced" / "Auditorium", root / "advanced" / "Auditorium"))
+    (scene / "cams" / f"{drop:08d}_cam.txt").unlink()
+    if image_too:
+        (scene / "images" / f"{drop:08d}.jpg").unlink()
+    pairs = read_pair(scene / "pair.txt")
+    kept = [(r, src, sc) for r, src, sc in zip(pairs.refs, pairs.sources, pairs.scores, strict=True) if r != drop]
+    write_pair(scene / "pair.txt", ViewPairs(refs=[r for r, _, _ in kept],
+                                             sources=[[v for v in src if v != drop] for _, src, _ in kept],
+                                             scores=[[x for v, x in zip(src, sc, strict=True) if v != drop]
+                                                     for _, src, sc in kept]))
+    return root
+
+
+def test_a_view_without_a_cam_gets_the_toolboxs_no_pose_entry_in_the_log(replica, tmp_path):
+    drop, views = 2, SCENES["Auditorium"][2]
+    root = _gapped_scene(replica, tmp_path, drop, image_too=False)
+    lines: list[str] = []
+    run_tnt(root, tmp_path / "out", scenes=["Auditorium"], say=lines.append, **FAST)
+    entries = _toolbox_read_log(Path(tnt_paths(tmp_path / "out", "advanced", "Auditorium")["log"]))
+    cams = _cams(root / "advanced" / "Auditorium" / "cams")
+    # One entry per image, at the image's position: the toolbox's converters write "k k 0" and the pose,
+    # or "k -1 0" and the identity for an image without one.
+    assert len(entries) == views and drop not in cams
+    for k, (meta, matrix) in enumerate(entries):
+        if k == drop:
+            assert meta == (k, -1, 0) and np.array_equal(matrix, np.eye(4))
+        else:
+            assert meta == (k, k, 0)
+            np.testing.assert_allclose(matrix @ cams[k].cam_T_world, np.eye(4), atol=1e-9)
+    assert any(f"{drop:08d}.jpg" in m and "-1 0" in m for m in lines if m.startswith("warning:"))
+
+
+def test_images_numbered_with_a_gap_are_refused_before_any_depth_map(replica, tmp_path, capsys):
+    root = _gapped_scene(replica, tmp_path, 1, image_too=True)
+    with pytest.raises(MochaInputError, match=r"images: no image 00000001; the \.log needs an entry for every image"):
+        run_tnt(root, tmp_path / "out", scenes=["Auditorium"], say=lambda msg: None, **FAST)
+    assert not (tmp_path / "out" / "work" / "advanced" / "Auditorium" / "depth_est").exists()
 
 
 def test_trajectory_log_round_trip_and_errors(tmp_path):

@@ -28,7 +28,7 @@ data:
   val_crop: []                 #   --max_w 768 --max_h 576; both are multiples of 32, so nothing is cut
   blendedmvs:
     train_list: training_list.txt    # the official lists of the low-res release: 106 training PIDs
-    val_list: validation_list.txt    #   and 7 validation PIDs
+    val_list: validation_list.txt    #   and 7 validation PIDs (the current BlendedMVS_training.txt is found too)
     image_size: [768, 576]
     scale_to: 100.0            # IGEV-MVS blendedmvs.py: each scan rescaled to DEPTH_MIN = 100
 # 16 epochs (TransMVSNet --epochs=16; IterMVS train_blend.sh --epochs 16 as well) at a global batch of 6

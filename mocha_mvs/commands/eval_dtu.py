@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import argparse
 
+from mocha_mvs.evaluation.naming import DEFAULT_METHOD
+
 HELP = "evaluate point clouds or meshes on DTU exactly as the official MATLAB code (accuracy, completeness)"
 
 
@@ -24,7 +26,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scans", type=int, nargs="+", default=None, metavar="N",
                    help="scan numbers (default: the 22 test scans; exactly one with a PLY --pred)")
     p.add_argument("--out", required=True, help="output folder for results.csv, results.json and vis/")
-    p.add_argument("--method", default="mvsnet", help="method name, the file prefix inside --pred (default: mvsnet)")
+    p.add_argument("--method", default=DEFAULT_METHOD,
+                   help=f"method name, the file prefix inside --pred (default: {DEFAULT_METHOD}, as mocha fuse's)")
     p.add_argument("--seed", type=int, default=0,
                    help="seed of the 0.2 mm reduction's visiting order, numpy default_rng(seed).permutation "
                         "(default: 0)")

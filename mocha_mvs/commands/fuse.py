@@ -15,6 +15,7 @@ import re
 
 from mocha_mvs.commands.mvs import add_training_root_arguments
 from mocha_mvs.device import add_device_arguments
+from mocha_mvs.evaluation.naming import DEFAULT_METHOD
 
 HELP = "fuse depth maps (depth_est/, confidence/) of MVSNet-format scans into point clouds (PLY)"
 
@@ -32,7 +33,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scans", type=int, nargs="+", default=None, help="scan numbers to fuse (needs --out-dir)")
     p.add_argument("--scan-id", type=int, default=None,
                    help="scan number for the official name of a single scan (default: from a scanN folder name)")
-    p.add_argument("--method", default="mocha", help="method name in official file names (default: mocha)")
+    p.add_argument("--method", default=DEFAULT_METHOD,
+                   help=f"method name in official file names (default: {DEFAULT_METHOD}, as mocha eval-dtu's)")
     p.add_argument("--mode", default="dynamic", choices=["normal", "dynamic", "igev"],
                    help="normal: 1 px / 0.01 / >= 3 views; dynamic (default): levels 2..10 at i/4 px, i/1300; "
                    "igev: IGEV-MVS's per-scan bisection of the dynamic thresholds (for comparability only)")
@@ -71,7 +73,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def _jobs(args) -> list[tuple[str, str, str, str]]:
     """(label, scan folder, depth folder, output path) per scan."""
     from mocha_mvs.errors import MochaInputError
-    from mocha_mvs.fusion.fuse import official_name
+    from mocha_mvs.evaluation.naming import official_name
 
     if args.train_scan is not None:
         if args.scans:

@@ -1,4 +1,4 @@
-"""``mocha mvs --weights W --scan-dir SCAN --out OUT [--views 5] [--iters 32] [--ref-views ...]``.
+"""``mocha mvs --weights W --scan-dir SCAN --out OUT [--views 5] [--iters N] [--ref-views ...]``.
 
 Writes depth maps, confidence, colour-mapped previews and cameras per reference view (all views of
 ``pair.txt`` by default) with :func:`mocha_mvs.inference.run_mvs`, whose docstring lists the files.
@@ -25,6 +25,9 @@ import argparse
 from mocha_mvs.device import add_device_arguments
 
 HELP = "multi-view depth maps (and confidence) for the reference views of an MVSNet-format scan"
+# Shared with mocha stereo and mocha reconstruct. No number: the default differs per checkpoint (the
+# bundled mvs-tiny-synth's is 8, a converted IGEV-MVS's 32), so the summary line prints the value used.
+ITERS_HELP = "update iterations (default: the checkpoint's config.iters, which the summary line prints)"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -35,7 +38,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_training_root_arguments(p)
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--views", type=int, default=5, help="reference + source views per depth map (5)")
-    p.add_argument("--iters", type=int, default=None, help="update iterations (default: the checkpoint's, 32)")
+    p.add_argument("--iters", type=int, default=None, help=ITERS_HELP)
     p.add_argument("--ref-views", type=int, nargs="+", default=None, help="only these reference views")
     p.add_argument("--image-size", default=None, help="resize every image to WxH first (e.g. 1600x1152)")
     p.add_argument("--max-size", type=int, default=None,

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 
+from mocha_mvs.commands.mvs import ITERS_HELP
 from mocha_mvs.commands.sfm import add_sfm_arguments
 from mocha_mvs.device import add_device_arguments
 
@@ -22,7 +23,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_sfm_arguments(p, max_size_help="longest image side for features, the scan and the depth maps (default "
                                        "1600; photos are never enlarged)")
     p.add_argument("--views", type=int, default=5, help="reference + source views per depth map (5)")
-    p.add_argument("--iters", type=int, default=None, help="update iterations (default: the checkpoint's)")
+    p.add_argument("--iters", type=int, default=None, help=ITERS_HELP)
     p.add_argument("--conf-thresh", type=float, default=None,
                    help="fusion confidence threshold (default: 0 for mvs-tiny-synth, whose confidence is not "
                         "calibrated, else 0.3)")
@@ -38,9 +39,10 @@ def run(args: argparse.Namespace) -> int:
     from mocha_mvs.custom.reconstruct import reconstruct
 
     res = reconstruct(args.images_dir, args.out, weights=args.weights, max_size=args.max_size, mesh=args.mesh,
-                      matcher=args.matcher, camera_model=args.camera_model, single_camera=args.single_camera,
-                      views=args.views, iters=args.iters, conf_thresh=args.conf_thresh, mesh_depth=args.mesh_depth,
-                      mesh_trim=args.mesh_trim, threads=args.threads, progress=not args.no_progress,
+                      matcher=args.matcher, overlap=args.overlap, camera_model=args.camera_model,
+                      single_camera=args.single_camera, views=args.views, iters=args.iters,
+                      conf_thresh=args.conf_thresh, mesh_depth=args.mesh_depth, mesh_trim=args.mesh_trim,
+                      threads=args.threads, progress=not args.no_progress,
                       device=args.device, precision=args.precision)
     print(res.summary())
     return 0

@@ -1,10 +1,11 @@
-"""``mocha stereo --weights W LEFT RIGHT --out DISP.pfm [--png DISP.png] [--iters 16] [--device auto]
+"""``mocha stereo --weights W LEFT RIGHT --out DISP.pfm [--png DISP.png] [--iters N] [--device auto]
 [--precision fp32]``."""
 
 from __future__ import annotations
 
 import argparse
 
+from mocha_mvs.commands.mvs import ITERS_HELP
 from mocha_mvs.device import add_device_arguments
 
 HELP = "estimate a left-referenced disparity map from a rectified stereo pair with a MoCha-Stereo checkpoint"
@@ -16,7 +17,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("right", help="right image (same size)")
     p.add_argument("--out", required=True, help="output disparity, PFM (float32, pixels)")
     p.add_argument("--png", default=None, help="also write a colour-mapped PNG")
-    p.add_argument("--iters", type=int, default=None, help="update iterations (default: the checkpoint's, 16)")
+    p.add_argument("--iters", type=int, default=None, help=ITERS_HELP)
     add_device_arguments(p)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
 
@@ -37,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
     write_pfm(args.out, disp)
     if args.png:
         write_image(args.png, disparity_to_colour(disp))
-    print(f"{args.out}: {disp.shape[1]}x{disp.shape[0]} disparity, {res.iters} iterations on {res.device} "
+    print(f"{args.out}: {disp.shape[1]}x{disp.shape[0]} disparity, {res.iters_text()} on {res.device} "
           f"({res.precision}), {res.seconds:.2f} s, "
           f"range {disp.min():.2f} .. {disp.max():.2f} px")
     return 0

@@ -64,7 +64,7 @@ def reconstruct_paths(out: str | os.PathLike) -> dict[str, str]:
 
 
 def reconstruct(images_dir: str | os.PathLike, out: str | os.PathLike, *, weights: str = DEFAULT_WEIGHTS,
-                max_size: int | None = None, mesh: bool = False, matcher: str = "exhaustive",
+                max_size: int | None = None, mesh: bool = False, matcher: str = "exhaustive", overlap: int = 10,
                 camera_model: str = "SIMPLE_RADIAL", single_camera: bool = False, views: int = 5,
                 iters: int | None = None, conf_thresh: float | None = None, mesh_depth: int | None = None,
                 mesh_trim: float | None = None, threads: int | None = None, progress: bool = True,
@@ -77,7 +77,8 @@ def reconstruct(images_dir: str | os.PathLike, out: str | os.PathLike, *, weight
         max_size: longest image side for SfM features, the scan and the depth maps (None:
             :data:`DEFAULT_MAX_SIZE`; smaller photos keep their size).
         mesh: also write a trimmed Poisson surface.
-        matcher, camera_model, single_camera: as :func:`~mocha_mvs.custom.sfm.run_sfm`.
+        matcher, overlap, camera_model, single_camera: as :func:`~mocha_mvs.custom.sfm.run_sfm` (``overlap``:
+            the sequential matcher's neighbours per image).
         views, iters: as :func:`~mocha_mvs.inference.run_mvs` (reference + sources per depth map).
         conf_thresh: fusion confidence threshold (default: 0 for uncalibrated bundled models, else 0.3).
         mesh_depth, mesh_trim: Poisson octree depth and density quantile (:mod:`mocha_mvs.mesh`).
@@ -115,7 +116,7 @@ def reconstruct(images_dir: str | os.PathLike, out: str | os.PathLike, *, weight
     start = time.perf_counter()
 
     t0 = time.perf_counter()
-    sfm = run_sfm(images_dir, out, matcher=matcher, max_size=max_size, camera_model=camera_model,
+    sfm = run_sfm(images_dir, out, matcher=matcher, overlap=overlap, max_size=max_size, camera_model=camera_model,
                   single_camera=single_camera, threads=threads, say=say)
     if sfm.seconds:
         result.seconds["sfm"] = time.perf_counter() - t0

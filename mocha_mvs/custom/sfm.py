@@ -126,6 +126,8 @@ def run_sfm(images_dir: str | os.PathLike, out: str | os.PathLike, *, matcher: s
         raise MochaInputError(f"--camera-model {camera_model!r}: expected one of {', '.join(SFM_CAMERA_MODELS)}")
     if max_size is not None and max_size < 32:
         raise MochaInputError(f"--max-size must be >= 32, got {max_size}")
+    if overlap < 1:
+        raise MochaInputError(f"--overlap must be >= 1 (neighbours per image of the sequential matcher), got {overlap}")
     names = list_images(images_dir)
     if os.path.abspath(out) == os.path.abspath(images_dir):
         raise MochaInputError(f"{out}: the output folder must not be the image folder")

@@ -7,9 +7,21 @@ angle): ``tests/test_colmap_import.py`` checks each projection against pycolmap'
 (FOV, thin-prism, division, EUCM, equirectangular) are refused with the COLMAP command that
 undistorts them.
 
-The undistorted camera keeps the image size; its K is OpenCV's optimal new camera matrix with no
-invalid pixel (``alpha = 0``, fisheye ``balance = 0``), COLMAP's ``image_undistorter`` default of
-no blank pixels. K here is in this project's pixel-centre convention (COLMAP's minus 0.5).
+What the undistorted camera is: the image keeps its size, and K becomes OpenCV's optimal new camera
+matrix for that size with ``alpha = 0`` (``cv2.getOptimalNewCameraMatrix``; for the fisheyes
+``cv2.fisheye.estimateNewCameraMatrixForUndistortRectify`` with ``balance = 0``), i.e. focal lengths
+and principal point chosen so that every output pixel samples inside the input image (as far as
+OpenCV's sampling of the border tells): no blank border, at the price of a zoom (barrel distortion)
+that drops part of the field of view. The images are resampled bilinearly (``cv2.remap``, border
+pixels replicated).
+
+This is not what COLMAP's ``image_undistorter`` does. COLMAP keeps the distorted camera's focal
+lengths and changes the image size instead: each side is scaled by the factor that leaves no blank
+pixel (its default ``blank_pixels = 0``; clamped to ``min_scale`` 0.2 .. ``max_scale`` 2), and the
+principal point is scaled with it. Both leave no blank pixel, but the images and K differ, so a scan
+imported from COLMAP's undistorted output (what ``mocha sfm`` does) and one undistorted here from the
+same distorted model are not the same files. K here is in this project's
+pixel-centre convention (COLMAP's minus 0.5).
 """
 
 from __future__ import annotations

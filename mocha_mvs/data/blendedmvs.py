@@ -2,7 +2,7 @@
 
 Layout of the official low-res set (``dataset_low_res``; docs/DATASETS.md)::
 
-    training_list.txt, validation_list.txt           one PID per line (the official files end lines in CRLF)
+    training_list.txt, validation_list.txt           one PID per line (or BlendedMVS_training.txt: LIST_ALIASES)
     {PID}/blended_images/{view:08d}.jpg              768x576 RGB; the {view:08d}_masked.jpg beside them are not read
     {PID}/cams/{view:08d}_cam.txt                    K for 768x576, "DEPTH_MIN DEPTH_INTERVAL DEPTH_NUM DEPTH_MAX"
     {PID}/cams/pair.txt                              up to 10 ranked sources per view
@@ -16,15 +16,24 @@ Choices, each with its reason:
   normalised to it, so a pixel outside has a target no hypothesis can reach and would only pull the
   estimate towards the range's end (wherever a rendered map reaches past its cam file's range). It
   is the rule of IGEV-MVS's BlendedMVS loader
-  (gangweiX/IGEV, ``IGEV-MVS/datasets/blendedmvs.py``); IterMVS (``datasets/blendedmvs.py``) keeps
-  only the lower bound, and MVSNet's TensorFlow trainer (``mvsnet/train.py``) shrinks the range by
-  one of its 128 plane steps at the near end and two at the far end because it classifies into
-  discrete planes. Our estimate is continuous (soft-argmin, then iterative updates), so the ends are
-  reachable and nothing is shrunk.
+  (gangweiX/IGEV, ``IGEV-MVS/datasets/blendedmvs.py``) and of IterMVS's current one
+  (FangjinhuaWang/IterMVS ``datasets/blendedmvs.py`` at dc20a23: both ends inclusive, after the same
+  scaling of map and range; its first version, ddb14c4, tested only ``depth > DEPTH_MIN``).
+  MVSNet's TensorFlow trainer (``mvsnet/train.py``) instead shrinks the range by one of its 128 plane
+  steps at the near end and two at the far end because it classifies into discrete planes. Our
+  estimate is continuous (soft-argmin, then iterative updates), so the ends are reachable and
+  nothing is shrunk.
 * **Depth range.** Per reference view from its own cam file: ``DEPTH_MIN`` and ``DEPTH_MAX``, the
-  first and the last number of the depth line (``CamFile.depth_range``); ``DEPTH_INTERVAL`` and
-  ``DEPTH_NUM`` are not used, the plane count is the network's (``model.num_depths``). A cam file
+  first and the last number of the depth line (``CamFile.depth_range``), the two numbers IterMVS's
+  current reader takes too; ``DEPTH_INTERVAL`` and ``DEPTH_NUM`` are not used (``MIN + INTERVAL x NUM``
+  is not taken for the far end), the plane count is the network's (``model.num_depths``). A cam file
   whose depth line is not the 4-value variant is an error naming the file.
+* **List files.** The first dataset description (YoYo000/BlendedMVS, commit b9a1c79) put
+  ``training_list.txt``, ``validation_list.txt`` and ``all_list.txt`` at the root, each with CRLF line
+  ends; the repository's current ``project_lists/`` has ``BlendedMVS_training.txt`` (LF) and
+  ``validation_list.txt`` (the only one still in CRLF). The reader accepts either line end, and a
+  default list name not found under the root is looked for under its other names
+  (:data:`LIST_ALIASES`); the error names every path it tried.
 * **Scene scale.** BlendedMVS scenes come in arbitrary units (depth ranges from below 1 to
   hundreds). Each scan is rescaled so that the ``DEPTH_MIN`` of its lowest-numbered usable view
   becomes ``scale_to`` (100, IGEV-MVS's constant; 0 keeps the files' units): translations, depths
@@ -67,10 +76,18 @@ from mocha_mvs.io.pairs import read_pair
 from mocha_mvs.io.pfm import read_pfm
 from mocha_mvs.io.scan import check_image_matches_K
 
-__all__ = ["BlendedMVSLayout", "BlendedMVSDataset", "read_scan_list", "find_scan_list"]
+__all__ = ["BlendedMVSLayout", "BlendedMVSDataset", "read_scan_list", "find_scan_list", "LIST_ALIASES"]
 
 # The draw of the training scene scale, as the DTU reader (IGEV-MVS's robust training).
 SCALE_RANGE = (0.8, 1.25)
+
+# The other names a default list has had (module docstring, "List files"), tried in this order under the
+# data root when the default name is not there. The training list was renamed; the validation list
+# moved into project_lists/ under its own name.
+LIST_ALIASES = {
+    "training_list.txt": ("BlendedMVS_training.txt", "project_lists/BlendedMVS_training.txt"),
+    "validation_list.txt": ("project_lists/validation_list.txt",),
+}
 
 
 @dataclass(frozen=True)
@@ -99,21 +116,26 @@ class BlendedMVSLayout:
 
 
 def find_scan_list(root: str | os.PathLike, list_path: str, what: str = "scan list") -> str:
-    """The list file: absolute as given; relative under ``root`` first, then from the working directory.
+    """The list file: absolute as given; relative under ``root`` first, then from the working directory,
+    then (for a name of :data:`LIST_ALIASES`) its other names under ``root``.
 
     Raises:
-        MochaInputError: neither exists; the message names the path under ``root`` and ``what``.
+        MochaInputError: none exists; the message names the path under ``root`` and ``what``, and the
+            other names tried.
     """
     if not list_path:
         raise MochaInputError(f"{what}: no list file given")
     if os.path.isabs(list_path):
         candidates = [list_path]
     else:
-        candidates = [os.path.join(os.fspath(root), list_path), list_path]
+        root = os.fspath(root)
+        candidates = [os.path.join(root, list_path), list_path]
+        candidates += [os.path.join(root, alias) for alias in LIST_ALIASES.get(os.path.normpath(list_path), ())]
     for path in candidates:
         if os.path.isfile(path):
             return path
-    raise MochaInputError(f"{candidates[0]}: {what} not found")
+    also = f" (nor {', '.join(candidates[2:])})" if len(candidates) > 2 else ""
+    raise MochaInputError(f"{candidates[0]}: {what} not found{also}")
 
 
 def read_scan_list(path: str | os.PathLike) -> list[str]:

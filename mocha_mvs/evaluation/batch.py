@@ -15,6 +15,7 @@ from pathlib import Path
 from mocha_mvs.data.splits import DTU_TEST
 from mocha_mvs.errors import MochaError, MochaInputError
 from mocha_mvs.evaluation.dtu import ScanResult
+from mocha_mvs.evaluation.naming import DEFAULT_METHOD
 from mocha_mvs.evaluation.report import VIS_MAX
 
 __all__ = ["ScanTask", "find_prediction", "plan_scans", "evaluate_scans", "evaluate_dtu"]
@@ -84,7 +85,7 @@ def _available_memory() -> int:
 
 
 def plan_scans(pred: str | os.PathLike, dtu_root: str | os.PathLike, *, scans: list[int] | None = None,
-               method: str = "mvsnet", seed: int = 0, perm: str | None = None, jobs: int = 0, threads: int = 0,
+               method: str = DEFAULT_METHOD, seed: int = 0, perm: str | None = None, jobs: int = 0, threads: int = 0,
                vis_dir: str | os.PathLike | None = None,
                vis_max: float = VIS_MAX) -> tuple[list[ScanTask], int]:
     """Resolve and check every input before anything runs; return the tasks and the process count.
@@ -182,7 +183,7 @@ def evaluate_scans(tasks: list[ScanTask], jobs: int, *, progress: bool = False) 
 
 
 def evaluate_dtu(pred: str | os.PathLike, dtu_root: str | os.PathLike, out: str | os.PathLike, *,
-                 scans: list[int] | None = None, method: str = "mvsnet", seed: int = 0, perm: str | None = None,
+                 scans: list[int] | None = None, method: str = DEFAULT_METHOD, seed: int = 0, perm: str | None = None,
                  jobs: int = 0, threads: int = 0, vis: bool = False, vis_max: float = VIS_MAX,
                  progress: bool = False) -> tuple[list[ScanResult], Path, Path]:
     """Evaluate the scans (:func:`plan_scans` for the arguments) and write ``out/results.csv`` and

@@ -2,8 +2,9 @@
 
 Reproduces ``PointCompareMain.m`` (with ``reducePts_haa.m``, ``MaxDistCP.m`` and, for meshes,
 ``MeshSupSamp``) and the statistics of ``ComputeStat_web.m``; the facts are in
-``../shared/specs/dtu_evaluation.md``. Given the same visiting permutation the reduced set, the
-masks, the counts and every distance below 20 mm are MATLAB's, and the means agree to about 1e-14.
+``../shared/specs/dtu_evaluation.md``. Given the same visiting permutation the counts (reduced set,
+points in the mask, above the plane) are MATLAB's, and the means, medians and variances agree to 1e-9
+relative (what ``tests/test_eval_dtu.py`` asserts against Octave's numbers of the reference case).
 
 API::
 

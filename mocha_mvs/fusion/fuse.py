@@ -39,6 +39,7 @@ import torch
 from mocha_core.geometry import transform_points
 from mocha_mvs.device import resolve_device
 from mocha_mvs.errors import MochaInputError
+from mocha_mvs.evaluation.naming import official_name
 from mocha_mvs.fusion.config import DYNAMIC_LEVELS, DYNAMIC_PIXEL_BASE, DYNAMIC_REL_BASE, FusionConfig, levels_for
 from mocha_mvs.fusion.consistency import (
     consistency_errors,
@@ -118,11 +119,6 @@ class FusionResult:
     def view(self) -> np.ndarray:
         """N int32 reference view of each point (points are stored view after view)."""
         return np.repeat(np.array([s.view for s in self.stats], dtype=np.int32), [s.points for s in self.stats])
-
-
-def official_name(method: str, scan: int) -> str:
-    """The DTU evaluation's file name, ``{method}{scan:03d}_l3.ply``."""
-    return f"{method}{scan:03d}_l3.ply"
 
 
 @dataclass(frozen=True)

@@ -340,9 +340,12 @@ def _read_images_txt(path: str) -> dict[int, ColmapImage]:
         cid = _numbers(path, lineno, tok[8:9], int, "an integer CAMERA_ID")[0]
         if not np.all(np.isfinite(pose)) or np.linalg.norm(pose[:4]) < 1e-12:
             raise MochaFormatError(path, f"image {iid}: the pose must be finite with a non-zero quaternion", lineno)
-        if k + 1 >= len(lines):
-            raise MochaFormatError(path, f"image {iid}: file ends before its POINTS2D line", lineno)
-        p_lineno, p_text = lines[k + 1]
+        # The last image's POINTS2D line may be missing altogether when it has no keypoints (a writer
+        # that ends the file without the empty line). COLMAP's reader takes such a file without error
+        # (its C++ reader then skips that image, its Python read_write_model.py gives it no points);
+        # it is kept here with no points, so that the import's "too few points" warning names it
+        # rather than it vanishing.
+        p_lineno, p_text = lines[k + 1] if k + 1 < len(lines) else (lineno, "")
         ptok = p_text.split()
         if len(ptok) % 3:
             raise MochaFormatError(path, f"image {iid}: expected X Y POINT3D_ID triples, got {len(ptok)} numbers",

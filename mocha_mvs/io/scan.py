@@ -18,7 +18,7 @@ from mocha_mvs.io.cams import CamFile, DepthLine, read_cam
 from mocha_mvs.io.images import image_size
 from mocha_mvs.io.pairs import ViewPairs, read_pair
 
-__all__ = ["ScanLayout", "find_scan", "check_image_matches_K", "IMAGE_EXTENSIONS"]
+__all__ = ["ScanLayout", "find_scan", "scan_images", "check_image_matches_K", "IMAGE_EXTENSIONS"]
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg")
 _VIEW_FILE = re.compile(r"^(\d+)(_cam)?\.\w+$")
@@ -94,6 +94,19 @@ def _index_folder(folder: str, suffix: str, exts: tuple[str, ...]) -> dict[int, 
             raise MochaInputError(f"{folder}: two files for view {view}: {os.path.basename(out[view])}, {name}")
         out[view] = os.path.join(folder, name)
     return out
+
+
+def scan_images(root: str | os.PathLike) -> dict[int, str]:
+    """Every image of ``root/images/`` by view id, whether or not it has a camera (:func:`find_scan`'s
+    layout keeps only the views with both).
+
+    Raises:
+        MochaInputError: no ``images/`` folder, or two files for one view.
+    """
+    image_dir = os.path.join(os.fspath(root), "images")
+    if not os.path.isdir(image_dir):
+        raise MochaInputError(f"{os.fspath(root)}: expected an images/ folder")
+    return _index_folder(image_dir, "", IMAGE_EXTENSIONS)
 
 
 def find_scan(root: str | os.PathLike, cam_dir: str | None = None, check_sizes: bool = True,

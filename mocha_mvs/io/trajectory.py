@@ -11,9 +11,12 @@ lines per camera, no blank lines between entries::
     0 0 0 1
 
 The matrix is the inverse of the MVSNet cam file's extrinsic (world-to-camera, docs/CONVENTIONS.md),
-so it is named ``world_T_cam`` here. The toolbox's own converters write the metadata of an image
-that has a pose as ``k k 0``, with ``k`` the image's index in the scene's sorted image list, which for
-the MVSNet-preprocessed scenes is the view id of ``{k:08d}.jpg``.
+so it is named ``world_T_cam`` here. The toolbox's own converters (``convert_to_logfile.py``) write one
+entry for every image of the scene, in the order of its sorted image list: ``k k 0`` and the pose for
+image ``k`` when it has one, ``k -1 0`` and the identity when it has none. Its reader takes the entries
+by position, not by metadata, so a log that leaves an image out shifts every later camera onto the
+wrong image without any error: :func:`entries_for_images` writes the full list. For the
+MVSNet-preprocessed scenes ``k`` is the view id of ``{k:08d}.jpg``.
 
 >>> import numpy as np
 >>> text = format_trajectory_log([LogEntry(metadata=(3, 3, 0), world_T_cam=np.eye(4))])
@@ -31,7 +34,11 @@ import numpy as np
 from mocha_mvs.errors import MochaFormatError, MochaInputError
 from mocha_mvs.io.atomic import atomic_open
 
-__all__ = ["LogEntry", "read_trajectory_log", "write_trajectory_log", "format_trajectory_log", "entries_from_cams"]
+__all__ = ["LogEntry", "read_trajectory_log", "write_trajectory_log", "format_trajectory_log", "entries_from_cams",
+           "entries_for_images", "NO_POSE"]
+
+# The toolbox's metadata for an image without a pose is ``k -1 0``; the -1 is this.
+NO_POSE = -1
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -43,9 +50,30 @@ class LogEntry:
 
 
 def entries_from_cams(cam_T_world: dict[int, np.ndarray]) -> list[LogEntry]:
-    """The log entries of views ``{view id: 4 x 4 world-to-camera}``, in view order (metadata ``v v 0``)."""
+    """The log entries of views ``{view id: 4 x 4 world-to-camera}``, in view order (metadata ``v v 0``).
+
+    Only the views given: for a scene's ``.log`` use :func:`entries_for_images`, which also covers the
+    images without a pose.
+    """
     return [LogEntry(metadata=(v, v, 0), world_T_cam=np.linalg.inv(np.asarray(T, dtype=np.float64)))
             for v, T in sorted(cam_T_world.items())]
+
+
+def entries_for_images(num_images: int, cam_T_world: dict[int, np.ndarray]) -> list[LogEntry]:
+    """One entry per image ``0 .. num_images - 1``, as the toolbox writes a scene's log: ``k k 0`` and the
+    camera-to-world pose where ``cam_T_world`` has image ``k``, else ``k -1 0`` and the identity.
+
+    >>> [e.metadata for e in entries_for_images(3, {0: np.eye(4), 2: np.eye(4)})]
+    [(0, 0, 0), (1, -1, 0), (2, 2, 0)]
+
+    Raises:
+        ValueError: a pose for an image outside ``0 .. num_images - 1``.
+    """
+    outside = sorted(v for v in cam_T_world if not 0 <= v < num_images)
+    if outside:
+        raise ValueError(f"poses for images {outside}, outside 0 .. {num_images - 1}")
+    posed = {e.metadata[0]: e for e in entries_from_cams(cam_T_world)}
+    return [posed.get(k, LogEntry(metadata=(k, NO_POSE, 0), world_T_cam=np.eye(4))) for k in range(num_images)]
 
 
 def format_trajectory_log(entries: list[LogEntry]) -> str:

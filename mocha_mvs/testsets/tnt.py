@@ -13,8 +13,11 @@ Per scene, with the settings of ``configs/datasets/tnt.yaml`` (:mod:`mocha_mvs.t
    ``views - 1`` sources, at ``image_size`` (resized, K scaled by the model's rule), each view's own
    depth range from its cam file's 4-value line (a 2-value line is refused: its far end would
    depend on a plane count the file does not give). Depth maps under ``OUT/work/{split}/{Scene}/``.
-2. ``OUT/{split}/{Scene}.log``: the camera of every view, camera-to-world
-   (:mod:`mocha_mvs.io.trajectory`), which the leaderboard uses to align the cloud with its GT.
+2. ``OUT/{split}/{Scene}.log``: one entry per image of ``images/``, in order, camera-to-world
+   (:mod:`mocha_mvs.io.trajectory`), which the leaderboard uses to align the cloud with its GT. An
+   image without a cam file gets the toolbox's ``k -1 0`` and the identity (and a warning), since the
+   log is read by position; images numbered with a gap are refused before anything runs, since the
+   position of every later image in the scene would be unknown.
 3. :func:`mocha_mvs.fusion.fuse.fuse_to_ply`: ``OUT/{split}/{Scene}.ply`` with the config's thresholds
    and the scene's ``min_views``.
 
@@ -37,7 +40,7 @@ from mocha_mvs.io.cams import DepthLine
 from mocha_mvs.testsets.common import DatasetRun, LazyModel, SceneResult, SceneSettingsRecord, fusion_config, views_for
 from mocha_mvs.testsets.config import DatasetConfig, SceneSettings, load_dataset_config, select_scenes
 
-__all__ = ["tnt_paths", "scene_cam_dir", "run_tnt"]
+__all__ = ["tnt_paths", "scene_cam_dir", "scene_log_entries", "run_tnt"]
 
 
 def tnt_paths(out: str | os.PathLike, split: str, scene: str) -> dict[str, str]:
@@ -50,6 +53,28 @@ def tnt_paths(out: str | os.PathLike, split: str, scene: str) -> dict[str, str]:
 def scene_cam_dir(cfg: DatasetConfig, scene: SceneSettings) -> str:
     """The scene's camera folder, relative to its folder (the split's ``cam_dir`` with the name filled in)."""
     return cfg.split(scene.split).cam_dir.format(scene=scene.name, scene_lower=scene.name.lower())
+
+
+def scene_log_entries(layout) -> tuple[list, list[str]]:
+    """The ``.log`` entries of a scene, one per image of ``images/``
+    (:func:`~mocha_mvs.io.trajectory.entries_for_images`), and the names of the images without a camera.
+
+    Raises:
+        MochaInputError: the images are not numbered 0 .. N-1 (names the missing ones).
+    """
+    from mocha_mvs.io.scan import scan_images
+    from mocha_mvs.io.trajectory import entries_for_images
+
+    images = scan_images(layout.root)
+    count = max(images) + 1 if images else 0
+    missing = [f"{v:08d}" for v in range(count) if v not in images]
+    if missing:
+        shown = ", ".join(missing[:10]) + (f" and {len(missing) - 10} more" if len(missing) > 10 else "")
+        raise MochaInputError(f"{os.path.join(layout.root, 'images')}: no image {shown}; the .log needs an entry "
+                              f"for every image of the scene in order, so images 0..{count - 1} must all be there")
+    poses = {v: layout.camera(v).cam_T_world for v in layout.view_ids}
+    poseless = [os.path.basename(images[v]) for v in sorted(set(images) - set(poses))]
+    return entries_for_images(count, poses), poseless
 
 
 def _check_scene(root: str, cfg: DatasetConfig, scene: SceneSettings, config_path: str):
@@ -75,6 +100,7 @@ def _check_scene(root: str, cfg: DatasetConfig, scene: SceneSettings, config_pat
         if cam.depth_line != DepthLine.MIN_INTERVAL_NUM_MAX:
             raise MochaFormatError(layout.cams[v], f"expected the 4-value depth line 'DEPTH_MIN DEPTH_INTERVAL "
                                    f"DEPTH_NUM DEPTH_MAX' of the T&T cams, found {cam.depth_line.value}")
+    scene_log_entries(layout)  # a gap in the image numbering is refused now, not after the depth maps
     return folder, cam_dir
 
 
@@ -109,7 +135,7 @@ def run_tnt(root: str | os.PathLike, out: str | os.PathLike, *, weights: str | o
     from mocha_mvs.fusion.fuse import fuse_to_ply
     from mocha_mvs.inference import run_mvs, target_size
     from mocha_mvs.io.scan import find_scan
-    from mocha_mvs.io.trajectory import entries_from_cams, write_trajectory_log
+    from mocha_mvs.io.trajectory import write_trajectory_log
 
     cfg, cfg_path = load_dataset_config(config, "tnt")
     chosen = select_scenes(cfg, cfg_path, splits=splits, scenes=scenes)
@@ -146,8 +172,12 @@ def run_tnt(root: str | os.PathLike, out: str | os.PathLike, *, weights: str | o
         mvs = run_mvs(model(), layout, paths["depths"], views=n, iters=iters, image_size=size, progress=progress,
                       device=torch_device, precision=precision)
         say(mvs.summary())
-        write_trajectory_log(paths["log"], entries_from_cams({v: layout.camera(v).cam_T_world
-                                                              for v in layout.view_ids}))
+        entries, poseless = scene_log_entries(layout)
+        if poseless:
+            say(f"warning: {scene.split}/{scene.name}: {len(poseless)} images without a camera in {cam_dir}/ "
+                f"({', '.join(poseless[:5])}{' ...' if len(poseless) > 5 else ''}): their .log entries are "
+                "'k -1 0' with the identity, as the T&T toolbox writes for an image without a pose")
+        write_trajectory_log(paths["log"], entries)
         fused = fuse_to_ply(folder, paths["depths"], paths["ply"], cam_dir=cam_dir, device=torch_device,
                             config=fusion_config(cfg, scene, conf_thresh, no_confidence),
                             label=f"{scene.split}/{scene.name}", log=say)

@@ -2,7 +2,7 @@
 
 What is written under the output root (the layout :mod:`mocha_mvs.data.blendedmvs` reads)::
 
-    training_list.txt, validation_list.txt, all_list.txt      one PID per line, CRLF as the official files
+    training_list.txt, validation_list.txt, all_list.txt      one PID per line, CRLF (the first release's lists)
     {PID}/blended_images/{view:08d}.jpg                      W x H RGB (JPEG, OpenCV's default quality 95)
     {PID}/blended_images/{view:08d}_masked.jpg               the same with the no-surface pixels black
     {PID}/cams/{view:08d}_cam.txt                            K for W x H, "DEPTH_MIN DEPTH_INTERVAL DEPTH_NUM DEPTH_MAX"
@@ -20,13 +20,18 @@ Choices (docs/DATASETS.md):
   translations and the depth lines alike; the GT stays exact up to float32 rounding.
 * **Depth line**: per view, ``DEPTH_MIN`` / ``DEPTH_MAX`` = the 0.5th / 99.5th percentile of the
   view's GT depth, so about 1 % of its surface pixels lie outside the range and the reader's validity
-  rule has pixels to drop; ``DEPTH_NUM`` = 192 and ``DEPTH_INTERVAL = (MAX - MIN) / NUM``, the relation
-  MIN + INTERVAL x NUM = MAX of the official example line ``0.367867 0.00391897 730 3.22871``.
+  rule has pixels to drop; ``DEPTH_NUM`` = 192 and ``DEPTH_INTERVAL = (MAX - MIN) / NUM``, so that
+  MIN + INTERVAL x NUM = MAX, as in MVSNet's 4-value cam lines (a Tanks and Temples one, Auditorium's
+  ``0.367867 0.00391897 730 3.22871``, satisfies it; no BlendedMVS cam file was at hand to check). The
+  reader uses MIN and MAX only, so the relation does not matter to it.
 * **pair.txt**: MVSNet's view-selection score (``mocha_mvs.data.view_selection``) on points
   back-projected from the GT depth maps (occlusion-tested against every view's depth), the 10 best
   sources with a positive score each, so a view can list fewer than 10, as in the official files.
 * **Lists**: the last ``round(N * 7 / 113)`` scans (at least 1) validate, as 7 of the 113 official
-  scenes do; the others train; a single scan is in both lists.
+  scenes do; the others train; a single scan is in both lists. Names and CRLF line ends are those of
+  the first dataset description (YoYo000/BlendedMVS b9a1c79); the current release renamed the
+  training list ``BlendedMVS_training.txt`` and keeps CRLF in ``validation_list.txt`` only, which the
+  reader also accepts (:data:`mocha_mvs.data.blendedmvs.LIST_ALIASES`).
 
 Seeds: the scene, rig, units and sensor noise of scan N depend on (seed, N) only, so the same
 arguments give the same bytes, whatever ``workers``.
