@@ -1,12 +1,17 @@
 """Training speed of the instant configs on CPU: samples/s and peak memory, fp32 against bf16 autocast.
 
-    python bench/train_speed.py [--threads 2] [--steps 8] [--size 64x32]
+    python bench/train_speed.py [--threads 2] [--steps 8] [--size 64x32] [--rounds 1] [--bf16-conv3d]
 
 Each (head, precision) runs in its own process (so the peak RSS is its own), on random tensors of the
 instant configs' shapes (stereo: crop 32x64 at the default size, batch 2; MVS: 3 views, batch 2), through the
 trainer's own task code (``mocha_mvs.engine.tasks``): autocast forward + loss, backward, clipping, AdamW.
 Prints samples/s, the peak RSS and the peak RSS above the process's state before the first step, and the
-bf16/fp32 ratios.
+bf16/fp32 ratios. ``bf16`` is the trainer's CPU ``mixed``: bf16 autocast with the 3-D convolutions in
+float32 (``mocha_core.layers.Conv3d``). ``--bf16-conv3d`` adds, as the anchor of that choice, bf16
+autocast with plain ``nn.Conv3d`` forwards (oneDNN's bf16 3-D kernels, what ``mixed`` ran before issue 25);
+it is refused on CPUs with AVX512_BF16, whose bf16 Conv3d backward gives non-finite gradients and has
+corrupted the heap (``../shared/repro/bf16_conv3d_grad.py``). ``--rounds N`` repeats every variant N times,
+interleaved, and reports the median of the per-process medians.
 """
 
 from __future__ import annotations
@@ -41,7 +46,7 @@ def one(head: str, precision: str, threads: int, steps: int, size: tuple[int, in
 
     torch.set_num_threads(threads)
     path = os.path.join(REPO, CONFIGS[head])
-    cfg = load_config(TrainConfig, path, [f"precision={precision}"])
+    cfg = load_config(TrainConfig, path, [f"precision={'fp32' if precision == 'fp32' else 'mixed'}"])
     task = make_task(cfg, resolve_model_config_path(cfg.model_config, path))
     torch.manual_seed(0)
     model = task.build_model()
@@ -64,7 +69,12 @@ def one(head: str, precision: str, threads: int, steps: int, size: tuple[int, in
                  "depth_min": torch.full((b,), 500.0), "depth_max": torch.full((b,), 900.0),
                  "depth": 500 + 400 * torch.rand(b, 1, h, w, generator=g),
                  "mask": torch.ones(b, 1, h, w, dtype=torch.bool)}
-    autocast = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if precision == "mixed" else None
+    if precision == "bf16_conv3d":
+        import mocha_core.layers as layers
+
+        layers.Conv3d.forward = torch.nn.Conv3d.forward
+        layers.ConvTranspose3d.forward = torch.nn.ConvTranspose3d.forward
+    autocast = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if precision != "fp32" else None
 
     def step():
         model.train()
@@ -89,9 +99,17 @@ def one(head: str, precision: str, threads: int, steps: int, size: tuple[int, in
     times.sort()
     median = times[len(times) // 2]
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    return {"head": head, "precision": "bf16" if precision == "mixed" else "fp32", "batch": b,
+    return {"head": head, "precision": {"mixed": "bf16"}.get(precision, precision), "batch": b,
             "samples_per_s": b / median, "median_step_s": median, "peak_rss_mb": peak,
             "peak_above_start_mb": peak - base}
+
+
+def _has_avx512_bf16() -> bool:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return any(line.startswith("flags") and "avx512_bf16" in line.split() for line in f)
+    except OSError:
+        return False
 
 
 def main() -> None:
@@ -99,29 +117,49 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--steps", type=int, default=8)
     ap.add_argument("--size", default="64x32", help="MVS image size WxH (multiples of 32)")
+    ap.add_argument("--rounds", type=int, default=1, help="runs of every variant, interleaved (median reported)")
+    ap.add_argument("--bf16-conv3d", action="store_true",
+                    help="also time bf16 autocast with oneDNN's bf16 3-D convolutions (refused on AVX512_BF16 CPUs)")
     ap.add_argument("--one", nargs=2, metavar=("HEAD", "PRECISION"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     size = tuple(int(x) for x in args.size.split("x"))
     if args.one:
         print(json.dumps(one(args.one[0], args.one[1], args.threads, args.steps, size)))
         return
+    if args.bf16_conv3d and _has_avx512_bf16():
+        print("train_speed: --bf16-conv3d refused: this CPU has AVX512_BF16, where oneDNN's bf16 Conv3d backward "
+              "is broken (../shared/repro/bf16_conv3d_grad.py)", file=sys.stderr)
+        sys.exit(2)
+    variants = ["fp32", "mixed"] + (["bf16_conv3d"] if args.bf16_conv3d else [])
     with open("/proc/loadavg") as f:
         load = f.read().split()[:3]
-    print(f"threads {args.threads}, {args.steps} timed steps (median), load average {' '.join(load)}")
+    print(f"threads {args.threads}, {args.steps} timed steps (median), {args.rounds} round(s) interleaved, "
+          f"load average {' '.join(load)}")
+    runs: dict[tuple[str, str], list[dict]] = {}
+    for _ in range(args.rounds):
+        for head in ("stereo", "mvs"):
+            for precision in variants:
+                out = subprocess.run([sys.executable, __file__, "--one", head, precision, "--threads",
+                                      str(args.threads), "--steps", str(args.steps), "--size", args.size],
+                                     capture_output=True, text=True, check=True, cwd=REPO)
+                r = json.loads(out.stdout.strip().splitlines()[-1])
+                runs.setdefault((head, r["precision"]), []).append(r)
     res = {}
+    for (head, precision), rs in runs.items():
+        rs = sorted(rs, key=lambda r: r["median_step_s"])
+        r = res[head, precision] = rs[len(rs) // 2]
+        spread = f", runs {rs[0]['median_step_s']:.3f}-{rs[-1]['median_step_s']:.3f} s" if len(rs) > 1 else ""
+        print(f"{head:6s} {precision:11s}: {r['samples_per_s']:.2f} samples/s (batch {r['batch']}, step "
+              f"{r['median_step_s']:.3f} s{spread}), peak RSS {r['peak_rss_mb']:.0f} MB "
+              f"({r['peak_above_start_mb']:.0f} MB above start)")
     for head in ("stereo", "mvs"):
-        for precision in ("fp32", "mixed"):
-            out = subprocess.run([sys.executable, __file__, "--one", head, precision, "--threads", str(args.threads),
-                                  "--steps", str(args.steps), "--size", args.size], capture_output=True, text=True,
-                                 check=True, cwd=REPO)
-            r = json.loads(out.stdout.strip().splitlines()[-1])
-            res[head, r["precision"]] = r
-            print(f"{head:6s} {r['precision']}: {r['samples_per_s']:.2f} samples/s (batch {r['batch']}, step "
-                  f"{r['median_step_s']:.2f} s), peak RSS {r['peak_rss_mb']:.0f} MB "
-                  f"({r['peak_above_start_mb']:.0f} MB above start)")
         f32, b16 = res[head, "fp32"], res[head, "bf16"]
         print(f"{head:6s} bf16/fp32: speed x{b16['samples_per_s'] / f32['samples_per_s']:.2f}, "
               f"peak memory above start x{b16['peak_above_start_mb'] / max(f32['peak_above_start_mb'], 1e-9):.2f}")
+        if (head, "bf16_conv3d") in res:
+            old = res[head, "bf16_conv3d"]
+            print(f"{head:6s} bf16 (float32 3-D convs) / bf16 (bf16 3-D convs): speed "
+                  f"x{b16['samples_per_s'] / old['samples_per_s']:.2f}")
     with open("/proc/loadavg") as f:
         print(f"load average at the end {' '.join(f.read().split()[:3])}")
 
