@@ -12,11 +12,19 @@ COLMAP's default of one camera per image instead).
 
 Run: ``python bench/sfm_speed.py [--reconstruct] [--mesh] [--threads 2] [--auto-cameras] [--views 0,1,2,...]``
 (``--views``: a subset, for trying the script; the targets are for all 49).
+
+``--determinism N`` (issue 30) instead runs ``mocha sfm`` N times each way, interleaved (default, then
+``--fast-nondeterministic``), and prints each way's median, range and stage medians, and how many
+distinct ``sparse/`` models each way made (a SHA-256 over its files): the cost of determinism.
+``--registration`` runs ``mocha sfm`` on the 49 images and on 16 of them (every third view) with
+automatic cameras, ``--single-camera``, other camera models and the sequential matcher, and prints the
+photos registered and the camera errors of each.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import os
 import re
 import shutil
@@ -63,6 +71,77 @@ def _run(cmd: list[str], what: str, target: float) -> str:
     return proc.stdout
 
 
+def _sparse_hash(sparse: str) -> str:
+    h = hashlib.sha256()
+    for name in sorted(os.listdir(sparse)):
+        with open(os.path.join(sparse, name), "rb") as f:
+            h.update(name.encode() + b"\0" + f.read())
+    return h.hexdigest()[:12]
+
+
+def _determinism(photos: str, tmp: str, rounds: int, common: list[str]) -> None:
+    ways = {"deterministic (default)": [], "--fast-nondeterministic": ["--fast-nondeterministic"]}
+    walls: dict[str, list[float]] = {w: [] for w in ways}
+    stages: dict[str, dict[str, list[float]]] = {w: {} for w in ways}
+    hashes: dict[str, set[str]] = {w: set() for w in ways}
+    registered: dict[str, set[str]] = {w: set() for w in ways}
+    loads = []
+    for r in range(rounds):
+        for way, extra in ways.items():
+            out = os.path.join(tmp, f"det_{r}_{len(extra)}")
+            loads.append(os.getloadavg()[0])
+            t0 = time.perf_counter()
+            proc = subprocess.run([sys.executable, "-m", "mocha_mvs", "sfm", photos, out, *common, *extra],
+                                  capture_output=True, text=True)
+            wall = time.perf_counter() - t0
+            if proc.returncode:
+                sys.exit(f"mocha sfm {' '.join(extra)} failed ({proc.returncode}):\n{proc.stderr}")
+            walls[way].append(wall)
+            for k, v in re.findall(r"^sfm: (\w+)\s+([\d.]+) s", proc.stdout, flags=re.M):
+                stages[way].setdefault(k, []).append(float(v))
+            registered[way].add(re.search(r"^sfm: (\d+ of \d+) images registered", proc.stdout, flags=re.M)[1])
+            hashes[way].add(_sparse_hash(os.path.join(out, "sparse")))
+            shutil.rmtree(out)
+    print(f"{rounds} interleaved rounds, 1-minute load before each run: median {np.median(loads):.2f}, "
+          f"range {min(loads):.2f}-{max(loads):.2f}")
+    base = float(np.median(walls["--fast-nondeterministic"]))
+    for way in ways:
+        w = walls[way]
+        st = ", ".join(f"{k} {np.median(v):.1f}" for k, v in stages[way].items())
+        print(f"{way}: median {np.median(w):.1f} s (range {min(w):.1f}-{max(w):.1f}), {np.median(w) / base:.2f}x "
+              f"the fast way; stage medians (s): {st}; registered {'/'.join(sorted(registered[way]))}; "
+              f"{len(hashes[way])} distinct sparse/ model(s) in {rounds} runs")
+
+
+_VARIANTS = {
+    "automatic cameras, SIMPLE_RADIAL, exhaustive": [],
+    "--single-camera": ["--single-camera"],
+    "--single-camera --camera-model PINHOLE": ["--single-camera", "--camera-model", "PINHOLE"],
+    "--single-camera --camera-model OPENCV": ["--single-camera", "--camera-model", "OPENCV"],
+    "--single-camera --matcher sequential": ["--single-camera", "--matcher", "sequential"],
+}
+
+
+def _registration(tmp: str, common: list[str]) -> None:
+    for label, views in (("49 views", list(range(49))), ("16 views (every third)", list(range(0, 49, 3)))):
+        photos = os.path.join(tmp, f"photos_{len(views)}")
+        os.makedirs(photos)
+        for v in views:
+            shutil.copy(DTU / "quarter" / "images" / f"{v:08d}.png", photos)
+        for name, extra in _VARIANTS.items():
+            out = os.path.join(tmp, "reg")
+            t0 = time.perf_counter()
+            proc = subprocess.run([sys.executable, "-m", "mocha_mvs", "sfm", photos, out, *common, *extra],
+                                  capture_output=True, text=True)
+            wall = time.perf_counter() - t0
+            if proc.returncode:
+                print(f"{label}, {name}: failed: {proc.stderr.strip()}")
+                continue
+            reg = re.search(r"^sfm: (\d+ of \d+) images registered", proc.stdout, flags=re.M)[1]
+            print(f"{label}, {name}: {reg} registered, {wall:.1f} s; {_quality(os.path.join(out, 'scan'))}")
+            shutil.rmtree(out)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--reconstruct", action="store_true", help="also time mocha reconstruct end to end")
@@ -71,15 +150,26 @@ def main() -> None:
     ap.add_argument("--auto-cameras", action="store_true",
                     help="COLMAP's automatic camera per image instead of --single-camera (DTU has one camera)")
     ap.add_argument("--views", default=None, help="comma-separated DTU view ids (default: all 49)")
+    ap.add_argument("--determinism", type=int, default=0, metavar="N",
+                    help="time N interleaved runs of mocha sfm with and without --fast-nondeterministic")
+    ap.add_argument("--registration", action="store_true",
+                    help="registered photos per camera mode, model and matcher, on 49 and 16 views")
     a = ap.parse_args()
     views = [int(v) for v in a.views.split(",")] if a.views else list(range(49))
     common = ["--threads", str(a.threads)] if a.threads else []
+    if a.registration:
+        with tempfile.TemporaryDirectory(prefix="sfm_bench_") as tmp:
+            _registration(tmp, common)
+        return
     common += [] if a.auto_cameras else ["--single-camera"]
     with tempfile.TemporaryDirectory(prefix="sfm_bench_") as tmp:
         photos = os.path.join(tmp, "photos")
         os.makedirs(photos)
         for v in views:
             shutil.copy(DTU / "quarter" / "images" / f"{v:08d}.png", photos)
+        if a.determinism:
+            _determinism(photos, tmp, a.determinism, common)
+            return
         out = os.path.join(tmp, "sfm")
         stdout = _run([sys.executable, "-m", "mocha_mvs", "sfm", photos, out, *common],
                       f"mocha sfm ({len(views)} images 400x300)", SFM_TARGET_S)

@@ -42,7 +42,8 @@ def run(args: argparse.Namespace) -> int:
                       matcher=args.matcher, overlap=args.overlap, camera_model=args.camera_model,
                       single_camera=args.single_camera, views=args.views, iters=args.iters,
                       conf_thresh=args.conf_thresh, mesh_depth=args.mesh_depth, mesh_trim=args.mesh_trim,
-                      threads=args.threads, progress=not args.no_progress,
+                      threads=args.threads, deterministic=not args.fast_nondeterministic,
+                      progress=not args.no_progress,
                       device=args.device, precision=args.precision)
     print(res.summary())
     return 0

@@ -29,7 +29,12 @@ def add_sfm_arguments(p: argparse.ArgumentParser,
                    help="COLMAP camera model to estimate (default SIMPLE_RADIAL; PINHOLE for undistorted images)")
     p.add_argument("--single-camera", action="store_true",
                    help="all photos share one camera (same body, lens and zoom)")
-    p.add_argument("--threads", type=int, default=None, help="CPU threads (default: all)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="CPU threads (default: all; SfM's features, matching and mapping take one unless "
+                        "--fast-nondeterministic)")
+    p.add_argument("--fast-nondeterministic", action="store_true",
+                   help="SfM's features, matching and mapping on every thread: faster, but the model (and all "
+                        "that follows) changes run to run")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -46,7 +51,8 @@ def run(args: argparse.Namespace) -> int:
 
     res = run_sfm(args.images_dir, args.out, matcher=args.matcher, max_size=args.max_size,
                   camera_model=args.camera_model, single_camera=args.single_camera, overlap=args.overlap,
-                  threads=args.threads, seed=args.seed, num_src=args.num_src,
+                  threads=args.threads, seed=args.seed, deterministic=not args.fast_nondeterministic,
+                  num_src=args.num_src,
                   depth_percentiles=args.depth_percentiles, margin=args.margin, verbose=args.verbose)
     print(res.summary())
     return 0

@@ -6,6 +6,8 @@ The stages are the library functions under the single commands, with their defau
 (``mocha fuse``: ``OUT/fused.ply``) and, with ``mesh``, :func:`mocha_mvs.mesh.poisson_mesh`
 (``OUT/mesh.ply``). Each stage is skipped when its output exists (``run_mvs`` skips finished views
 itself), so a rerun after an interruption continues where it stopped; delete a stage's output to redo it.
+A new ``OUT`` is built as ``OUT.partial`` and renamed at the end (:func:`mocha_mvs.custom.sfm.staged_output`):
+a failed run leaves no ``OUT``, and one that failed after a stage finished keeps ``OUT.partial`` to resume.
 
 The photos are used with their longest side at most ``max_size`` (:data:`DEFAULT_MAX_SIZE`), the
 depth maps at the scan's size rounded down to multiples of 32 (``mocha mvs --max-size``). The bundled
@@ -23,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mocha_mvs.custom.sfm import run_sfm, sfm_paths
+from mocha_mvs.custom.sfm import check_sfm_options, run_sfm, sfm_finished_stages, sfm_paths, staged_output
 from mocha_mvs.errors import MochaInputError
 
 __all__ = ["DEFAULT_WEIGHTS", "DEFAULT_MAX_SIZE", "ReconstructResult", "reconstruct", "reconstruct_paths"]
@@ -67,7 +69,8 @@ def reconstruct(images_dir: str | os.PathLike, out: str | os.PathLike, *, weight
                 max_size: int | None = None, mesh: bool = False, matcher: str = "exhaustive", overlap: int = 10,
                 camera_model: str = "SIMPLE_RADIAL", single_camera: bool = False, views: int = 5,
                 iters: int | None = None, conf_thresh: float | None = None, mesh_depth: int | None = None,
-                mesh_trim: float | None = None, threads: int | None = None, progress: bool = True,
+                mesh_trim: float | None = None, threads: int | None = None, deterministic: bool = True,
+                progress: bool = True,
                 device: str = "auto", precision: str = "fp32",
                 say: Callable[[str], None] = print) -> ReconstructResult:
     """Run sfm -> import -> mvs -> fuse (-> mesh) under ``out`` (see the module docstring).
@@ -82,7 +85,10 @@ def reconstruct(images_dir: str | os.PathLike, out: str | os.PathLike, *, weight
         views, iters: as :func:`~mocha_mvs.inference.run_mvs` (reference + sources per depth map).
         conf_thresh: fusion confidence threshold (default: 0 for uncalibrated bundled models, else 0.3).
         mesh_depth, mesh_trim: Poisson octree depth and density quantile (:mod:`mocha_mvs.mesh`).
-        threads: CPU threads for every stage (default: all).
+        threads: CPU threads for every stage (default: all; SfM's features, matching and mapping take one
+            unless ``deterministic`` is False).
+        deterministic: as :func:`~mocha_mvs.custom.sfm.run_sfm`; the depth maps and the fusion repeat
+            themselves on the same machine and thread count anyway.
         progress: progress bar for the depth maps.
         device, precision: where the depth maps and the fusion run, and the network's autocast dtype
             (:mod:`mocha_mvs.device`; SfM and the mesh run on the CPU whatever is chosen).
@@ -91,13 +97,6 @@ def reconstruct(images_dir: str | os.PathLike, out: str | os.PathLike, *, weight
 
     from mocha_mvs import zoo
     from mocha_mvs.device import autocast_dtype, resolve_device
-    from mocha_mvs.fusion.config import FusionConfig
-    from mocha_mvs.fusion.fuse import console_log, fuse_to_ply
-    from mocha_mvs.inference import run_mvs
-    from mocha_mvs.io.images import image_size
-    from mocha_mvs.io.ply import read_ply
-    from mocha_mvs.io.scan import find_scan
-    from mocha_mvs.mesh import DEFAULT_POISSON_DEPTH, DEFAULT_TRIM_QUANTILE, poisson_mesh
 
     # Refused before SfM spends minutes: an unavailable GPU or an unknown precision.
     torch_device = resolve_device(device)
@@ -110,6 +109,38 @@ def reconstruct(images_dir: str | os.PathLike, out: str | os.PathLike, *, weight
     max_size = DEFAULT_MAX_SIZE if max_size is None else int(max_size)
     if conf_thresh is None:
         conf_thresh = 0.0 if weights in _UNCALIBRATED else 0.3
+    check_sfm_options(os.fspath(images_dir), os.fspath(out), matcher, camera_model, max_size, overlap)
+    final = reconstruct_paths(out)
+    with staged_output(out, _finished_stages, say=say) as work:
+        result = _stages(images_dir, work, weights, weights_file, max_size, mesh, matcher, overlap, camera_model,
+                         single_camera, views, iters, conf_thresh, mesh_depth, mesh_trim, threads, deterministic,
+                         progress, torch_device, precision, say)
+    result.out, result.fused = os.fspath(out), final["fused"]
+    result.mesh = final["mesh"] if mesh else None
+    return result
+
+
+def _finished_stages(out: str) -> list[str]:
+    paths = reconstruct_paths(out)
+    done = [f"sfm {s}" for s in sfm_finished_stages(out)]
+    depth = os.path.join(paths["mvs"], "depth_est")
+    if os.path.isdir(depth) and os.listdir(depth):
+        done.append("mvs (some or all views)")
+    done += [s for s in ("fused", "mesh") if os.path.isfile(paths[s])]
+    return done
+
+
+def _stages(images_dir, out, weights, weights_file, max_size, mesh, matcher, overlap, camera_model, single_camera,
+            views, iters, conf_thresh, mesh_depth, mesh_trim, threads, deterministic, progress, torch_device,
+            precision, say) -> ReconstructResult:
+    from mocha_mvs.fusion.config import FusionConfig
+    from mocha_mvs.fusion.fuse import console_log, fuse_to_ply
+    from mocha_mvs.inference import run_mvs
+    from mocha_mvs.io.images import image_size
+    from mocha_mvs.io.ply import read_ply
+    from mocha_mvs.io.scan import find_scan
+    from mocha_mvs.mesh import DEFAULT_POISSON_DEPTH, DEFAULT_TRIM_QUANTILE, poisson_mesh
+
     paths = reconstruct_paths(out)
     result = ReconstructResult(out=os.fspath(out), fused=paths["fused"], mesh=paths["mesh"] if mesh else None,
                                num_views=0, num_points=0)
@@ -117,7 +148,7 @@ def reconstruct(images_dir: str | os.PathLike, out: str | os.PathLike, *, weight
 
     t0 = time.perf_counter()
     sfm = run_sfm(images_dir, out, matcher=matcher, overlap=overlap, max_size=max_size, camera_model=camera_model,
-                  single_camera=single_camera, threads=threads, say=say)
+                  single_camera=single_camera, threads=threads, deterministic=deterministic, staged=False, say=say)
     if sfm.seconds:
         result.seconds["sfm"] = time.perf_counter() - t0
     result.skipped_stages += [f"sfm {s}" for s in sfm.skipped_stages]

@@ -15,22 +15,34 @@ Stages, each timed, each skipped when its output is already there (so an interru
 ``features`` to ``mapping`` rerun together when ``OUT/sparse/`` is missing (a database left by a
 crash is deleted first); every stage writes into a temporary folder renamed at its end. pycolmap is
 an optional dependency (``pip install -e '.[sfm]'``), imported when a stage runs.
+
+A new ``OUT`` is built as ``OUT.partial`` and renamed to ``OUT`` once every stage has finished
+(:func:`staged_output`), so a failed run leaves no ``OUT``. When it fails after some stages finished,
+``OUT.partial`` is kept and the error line says so: the same command resumes from it (also after a
+``kill -9``).
+
+Deterministic by default: features, matching and mapping run on one thread with COLMAP's seed fixed
+(its RANSAC and bundle adjustment are otherwise reordered by the threads' scheduling, and the model
+changes run to run); ``deterministic=False`` (``--fast-nondeterministic``) gives them every thread.
+The undistortion works image by image, so it keeps its threads either way.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 from mocha_mvs.custom.colmap_import import ColmapImport, import_colmap
-from mocha_mvs.errors import MochaInputError
+from mocha_mvs.errors import MochaError, MochaInputError
 from mocha_mvs.io.atomic import atomic_folder
 from mocha_mvs.io.colmap import read_colmap_model
 
-__all__ = ["SFM_CAMERA_MODELS", "MATCHERS", "SfmResult", "require_pycolmap", "list_images", "run_sfm", "sfm_paths"]
+__all__ = ["SFM_CAMERA_MODELS", "MATCHERS", "SfmResult", "require_pycolmap", "list_images", "run_sfm", "sfm_paths",
+           "sfm_finished_stages", "staged_output"]
 
 # The models COLMAP's mapper refines and its undistorter turns into pinhole cameras.
 SFM_CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV",
@@ -92,6 +104,59 @@ def list_images(images_dir: str | os.PathLike) -> list[str]:
     return names
 
 
+def sfm_finished_stages(out: str | os.PathLike) -> list[str]:
+    """The stages of :func:`run_sfm` whose outputs are complete under ``out``."""
+    paths = sfm_paths(out)
+    done = ["features", "matching", "mapping"] if _model_complete(paths["sparse"]) else []
+    if _model_complete(os.path.join(paths["undistorted"], "sparse")):
+        done.append("undistortion")
+    if os.path.isdir(paths["scan"]):
+        done.append("import")
+    return done
+
+
+@contextlib.contextmanager
+def staged_output(out: str | os.PathLike, finished: Callable[[str], list[str]],
+                  say: Callable[[str], None] = print) -> Iterator[str]:
+    """Yield the folder to build ``out`` in: ``out`` itself when it already holds files (a finished run or
+    one to continue), else ``out.partial``, renamed to ``out`` when the ``with`` block succeeds.
+
+    On an exception ``out.partial`` is deleted when ``finished(out.partial)`` is empty; otherwise it is
+    kept for the rerun to resume, and a :class:`MochaError` is raised again with that said at the end of
+    its line (other exceptions pass unchanged: their traceback is the report).
+    """
+    out = os.path.normpath(os.fspath(out))
+    if os.path.isdir(out) and os.listdir(out):
+        yield out
+        return
+    work = out + ".partial"
+    if os.path.isdir(work):
+        say(f"resuming in {work} (left by an earlier run: {', '.join(finished(work)) or 'no stage'} finished)")
+    os.makedirs(work, exist_ok=True)
+    try:
+        yield work
+    except BaseException as e:
+        done = finished(work)
+        if not done:
+            shutil.rmtree(work, ignore_errors=True)
+            raise
+        if isinstance(e, MochaError):
+            raise MochaInputError(f"{e} [finished stages ({', '.join(done)}) kept in {work}; the same command "
+                                  "resumes from them]") from None
+        raise
+    if os.path.isdir(out):
+        os.rmdir(out)  # empty (checked above); a rename onto a folder needs none there on Windows
+    os.replace(work, out)
+
+
+def _images_with_features(pycolmap, db: str) -> int:
+    database = pycolmap.Database.open(db)
+    try:
+        return sum(1 for im in database.read_all_images() if database.num_keypoints_for_image(im.image_id) > 0)
+    finally:
+        database.close()
+
+
 def _model_complete(folder: str) -> bool:
     return all(os.path.isfile(os.path.join(folder, f"{n}.bin")) or os.path.isfile(os.path.join(folder, f"{n}.txt"))
                for n in ("cameras", "images", "points3D"))
@@ -99,9 +164,10 @@ def _model_complete(folder: str) -> bool:
 
 def run_sfm(images_dir: str | os.PathLike, out: str | os.PathLike, *, matcher: str = "exhaustive",
             max_size: int | None = None, camera_model: str = "SIMPLE_RADIAL", single_camera: bool = False,
-            overlap: int = 10, threads: int | None = None, seed: int = 0, num_src: int = 10,
+            overlap: int = 10, threads: int | None = None, seed: int = 0, deterministic: bool = True,
+            num_src: int = 10,
             depth_percentiles: tuple[float, float] | None = None, margin: float | None = None,
-            verbose: bool = False, say: Callable[[str], None] = print) -> SfmResult:
+            verbose: bool = False, staged: bool = True, say: Callable[[str], None] = print) -> SfmResult:
     """Photos in ``images_dir`` -> COLMAP model -> MVSNet-format scan, under ``out`` (see the module docstring).
 
     Args:
@@ -110,16 +176,33 @@ def run_sfm(images_dir: str | os.PathLike, out: str | os.PathLike, *, matcher: s
         camera_model: the COLMAP model to estimate (:data:`SFM_CAMERA_MODELS`; SIMPLE_RADIAL, COLMAP's
             default, suits most photos).
         single_camera: all photos share one camera (same body, lens and zoom).
-        threads: CPU threads (default: all).
+        threads: CPU threads (default: all); with ``deterministic`` only the undistortion uses them.
         seed: COLMAP's random seed.
+        deterministic: features, matching and mapping on one thread, for a byte-identical model run to run.
         num_src, depth_percentiles, margin: passed to the import (None: its defaults).
         verbose: show COLMAP's own log (stderr).
+        staged: build a new ``out`` as ``out.partial`` (:func:`staged_output`); False works in ``out`` itself,
+            for a caller that stages the folder around more stages (``mocha reconstruct``).
         say: receives the progress lines.
 
     Raises:
         MochaInputError: pycolmap missing, bad options, too few images, or fewer than 2 registered.
     """
     images_dir, out = os.fspath(images_dir), os.fspath(out)
+    names = check_sfm_options(images_dir, out, matcher, camera_model, max_size, overlap)
+    stage = staged_output(out, sfm_finished_stages, say=say) if staged else contextlib.nullcontext(out)
+    with stage as work:
+        result = _sfm_stages(images_dir, work, names, matcher=matcher, max_size=max_size, camera_model=camera_model,
+                             single_camera=single_camera, overlap=overlap, threads=threads, seed=seed,
+                             deterministic=deterministic, num_src=num_src, depth_percentiles=depth_percentiles,
+                             margin=margin, verbose=verbose, say=say)
+    result.out = out
+    return result
+
+
+def check_sfm_options(images_dir: str, out: str, matcher: str, camera_model: str, max_size: int | None,
+                      overlap: int) -> list[str]:
+    """The photos' names, once the options are checked (before any folder is made)."""
     if matcher not in MATCHERS:
         raise MochaInputError(f"--matcher {matcher!r}: expected one of {', '.join(MATCHERS)}")
     if camera_model not in SFM_CAMERA_MODELS:
@@ -131,15 +214,25 @@ def run_sfm(images_dir: str | os.PathLike, out: str | os.PathLike, *, matcher: s
     names = list_images(images_dir)
     if os.path.abspath(out) == os.path.abspath(images_dir):
         raise MochaInputError(f"{out}: the output folder must not be the image folder")
+    return names
+
+
+def _sfm_stages(images_dir: str, out: str, names: list[str], *, matcher: str, max_size: int | None,
+                camera_model: str, single_camera: bool, overlap: int, threads: int | None, seed: int,
+                deterministic: bool, num_src: int, depth_percentiles: tuple[float, float] | None,
+                margin: float | None, verbose: bool, say: Callable[[str], None]) -> SfmResult:
     paths = sfm_paths(out)
     result = SfmResult(out=out, num_images=len(names), num_registered=0, num_points=0, num_models=None)
     pycolmap = None
     if not (_model_complete(paths["sparse"]) and _model_complete(os.path.join(paths["undistorted"], "sparse"))):
         pycolmap = require_pycolmap()
         pycolmap.set_random_seed(seed)
-        # COLMAP logs every step at INFO level through glog; the stage lines below are the progress.
-        pycolmap.logging.minloglevel = 0 if verbose else 2
+        # COLMAP logs every step through glog; the stage lines below are the progress, and its errors
+        # (an unreadable photo, no model) come back as this module's one-line errors, so only a fatal
+        # one is shown without --verbose.
+        pycolmap.logging.minloglevel = 0 if verbose else 3
     n_threads = -1 if threads is None else int(threads)
+    sfm_threads = 1 if deterministic else n_threads
     os.makedirs(out, exist_ok=True)
 
     if _model_complete(paths["sparse"]):
@@ -155,7 +248,7 @@ def run_sfm(images_dir: str | os.PathLike, out: str | os.PathLike, *, matcher: s
         say(f"sfm: features of {len(names)} images ({camera_model}, {cameras}{at_most}) ...")
         t0 = time.perf_counter()
         extraction = pycolmap.FeatureExtractionOptions()
-        extraction.num_threads = n_threads
+        extraction.num_threads = sfm_threads
         if max_size:
             extraction.max_image_size = int(max_size)
         reader = pycolmap.ImageReaderOptions()
@@ -164,11 +257,15 @@ def run_sfm(images_dir: str | os.PathLike, out: str | os.PathLike, *, matcher: s
                                   camera_mode=pycolmap.CameraMode.SINGLE if single_camera else pycolmap.CameraMode.AUTO,
                                   reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
         result.seconds["features"] = time.perf_counter() - t0
+        read = _images_with_features(pycolmap, db)
+        if read < 2:
+            raise MochaInputError(f"{images_dir}: COLMAP read features from {read} of {len(names)} photos, structure "
+                                  "from motion needs 2 (corrupt or unsupported image files?)")
         say(f"sfm: features      {result.seconds['features']:7.1f} s")
 
         t0 = time.perf_counter()
         matching = pycolmap.FeatureMatchingOptions()
-        matching.num_threads = n_threads
+        matching.num_threads = sfm_threads
         if matcher == "exhaustive":
             pycolmap.match_exhaustive(db, matching_options=matching, device=pycolmap.Device.cpu)
         else:
@@ -181,8 +278,10 @@ def run_sfm(images_dir: str | os.PathLike, out: str | os.PathLike, *, matcher: s
 
         t0 = time.perf_counter()
         options = pycolmap.IncrementalPipelineOptions()
-        options.num_threads = n_threads
+        options.num_threads = sfm_threads
+        options.mapper.num_threads = sfm_threads
         options.random_seed = seed
+        options.mapper.random_seed = seed
         registered = [0]
 
         def next_image() -> None:
