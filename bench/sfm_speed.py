@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mocha_mvs.errors import MochaInputError
 from mocha_mvs.evaluation.alignment import rig_errors
 from mocha_mvs.io.cams import read_cam
 from mocha_mvs.io.scan import find_scan
@@ -123,7 +124,7 @@ _VARIANTS = {
 
 
 def _registration(tmp: str, common: list[str]) -> None:
-    for label, views in (("49 views", list(range(49))), ("16 views (every third)", list(range(0, 49, 3)))):
+    for label, views in (("49 views", list(range(49))), ("16 views (every third)", list(range(0, 48, 3)))):
         photos = os.path.join(tmp, f"photos_{len(views)}")
         os.makedirs(photos)
         for v in views:
@@ -138,7 +139,13 @@ def _registration(tmp: str, common: list[str]) -> None:
                 print(f"{label}, {name}: failed: {proc.stderr.strip()}")
                 continue
             reg = re.search(r"^sfm: (\d+ of \d+) images registered", proc.stdout, flags=re.M)[1]
-            print(f"{label}, {name}: {reg} registered, {wall:.1f} s; {_quality(os.path.join(out, 'scan'))}")
+            retry = re.search(r"^sfm: retry\s+(.*)$", proc.stdout, flags=re.M)
+            try:
+                quality = _quality(os.path.join(out, "scan"))
+            except MochaInputError as e:  # fewer than 3 cameras: no similarity
+                quality = str(e)
+            print(f"{label}, {name}: {reg} registered, {wall:.1f} s; retry: {retry[1] if retry else 'not needed'}; "
+                  f"{quality}")
             shutil.rmtree(out)
 
 

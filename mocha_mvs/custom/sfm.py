@@ -149,6 +149,36 @@ def staged_output(out: str | os.PathLike, finished: Callable[[str], list[str]],
     os.replace(work, out)
 
 
+# Looser than COLMAP's defaults (30 inliers, ratio 0.25, 3 trials) for one more pass over the photos the
+# first pass left out: on DTU's 49 images it registered the one left out, and the pose check of the
+# global bundle adjustment that follows still applies.
+_RETRY_MIN_INLIERS, _RETRY_MIN_INLIER_RATIO, _RETRY_TRIALS = 15, 0.1, 10
+
+
+def _retry_unregistered(pycolmap, db: str, images_dir: str, model, options, out: str, seed: int):
+    """``model`` continued by one more mapping pass with looser pose thresholds; kept only when it
+    registers more images."""
+    start, dest = os.path.join(out, ".retry_in.tmp"), os.path.join(out, ".retry.tmp")
+    for d in (start, dest):
+        shutil.rmtree(d, ignore_errors=True)
+        os.makedirs(d)
+    try:
+        model.write(start)
+        options.mapper.abs_pose_min_num_inliers = _RETRY_MIN_INLIERS
+        options.mapper.abs_pose_min_inlier_ratio = _RETRY_MIN_INLIER_RATIO
+        options.mapper.max_reg_trials = _RETRY_TRIALS
+        pycolmap.set_random_seed(seed)
+        models = pycolmap.incremental_mapping(db, images_dir, dest, options=options, input_path=start)
+        if models:
+            again = max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
+            if again.num_reg_images() > model.num_reg_images():
+                return again
+        return model
+    finally:
+        for d in (start, dest):
+            shutil.rmtree(d, ignore_errors=True)
+
+
 def _images_with_features(pycolmap, db: str) -> int:
     database = pycolmap.Database.open(db)
     try:
@@ -299,6 +329,11 @@ def _sfm_stages(images_dir: str, out: str, names: list[str], *, matcher: str, ma
                 raise MochaInputError(f"{images_dir}: structure from motion registered no image (too little "
                                       "overlap or texture between the photos?)")
             best = max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
+            left_out = len(names) - best.num_reg_images()
+            if left_out:
+                best = _retry_unregistered(pycolmap, db, images_dir, best, options, out, seed)
+                say(f"sfm: retry         {left_out - (len(names) - best.num_reg_images())} of the {left_out} "
+                    "unregistered images registered with looser pose thresholds")
             if best.num_reg_images() < 2:
                 raise MochaInputError(f"{images_dir}: structure from motion registered {best.num_reg_images()} of "
                                       f"{len(names)} images (too little overlap or texture?)")
