@@ -150,8 +150,8 @@ def staged_output(out: str | os.PathLike, finished: Callable[[str], list[str]],
 
 
 # Looser than COLMAP's defaults (30 inliers, ratio 0.25, 3 trials) for one more pass over the photos the
-# first pass left out: on DTU's 49 images it registered the one left out, and the pose check of the
-# global bundle adjustment that follows still applies.
+# first pass left out: at the defaults DTU's 49 images register 48 and a 16-view ring 10; with these all
+# register, and the camera errors against DTU barely move (docs/BENCHMARKS.md), so they admit no bad pose there.
 _RETRY_MIN_INLIERS, _RETRY_MIN_INLIER_RATIO, _RETRY_TRIALS = 15, 0.1, 10
 
 
