@@ -52,6 +52,8 @@ def test_reconstruct_passes_overlap_to_the_sequential_matcher(tmp_path, monkeypa
         raise _MatcherReached
 
     monkeypatch.setattr(pycolmap, "extract_features", lambda *args, **kwargs: None)
+    # No features were extracted: the count that refuses unreadable photos must not stop SfM before matching.
+    monkeypatch.setattr("mocha_mvs.custom.sfm._images_with_features", lambda pycolmap, db: 3)
     monkeypatch.setattr(pycolmap, "match_sequential", match_sequential)
     photos = tmp_path / "photos"
     rng = np.random.default_rng(0)
