@@ -2,10 +2,11 @@
 
 * MVS: ``mocha mvs`` and ``mocha fuse`` with ``mvs-tiny-synth`` on the real DTU scan 24 sample
   (quarter resolution, four neighbouring reference views), and the share of fused points that project
-  inside the object masks of the 45 views that took no part in the reconstruction.
+  inside the object masks of the 45 views that took no part in the reconstruction, and issue 27's
+  speckle share (points outside more than 10 % of those masks).
 * Stereo: ``stereo-tiny-synth`` on the four Middlebury v2 pairs, bad-2 per pair beside StereoSGBM.
 
-The mask-share floor is docs/TRAINING.md's target for this setup; the bad-2 ceilings are what the
+The mask-share floor is docs/TRAINING.md's target for this setup; the speckle and bad-2 ceilings are what the
 committed weights reach (measured, see docs/TRAINING.md) with a small margin: they guard against
 regressions of the pipeline, not a claim of quality.
 """
@@ -33,6 +34,11 @@ VIEWS = [0, 1, 9, 10]
 # (2026-12-17, the committed weights; old model 63.4 %, a plane 48.3 %): the margin is only 0.6 points
 # (~800 of 138,335 points), which float rounding on another CPU moves by far less; a miss is a missed target.
 MASK_SHARE_FLOOR = 85.0
+# Issue 27's speckle share (points outside the masks of > 10 % of the other views that see them):
+# a regression guard, not the target. The issue's target is <= 2 %, missed today: measured 12.67 %
+# (2026-12-21, the committed weights, Zen 1 VM; 85.65 % inside all, 138,337 points); the ceiling
+# leaves 1.3 points (~1,800 points) for another CPU's rounding or a harmless pipeline change.
+SPECKLE_CEILING = 14.0
 # bad-2 (%) the committed stereo weights reach per pair, plus a margin; StereoSGBM is printed beside.
 # Measured 2026-12-17 (the committed weights): cones 17.8, teddy 22.7, tsukuba 7.1, venus 5.0 (StereoSGBM
 # 11.2, 14.3, 4.0, 1.3); the model of 2026-12-13 reached 44.1, 74.3, 95.5, 96.1.
@@ -82,6 +88,7 @@ def test_dtu_scan24_depth_maps_are_written_and_inside_the_depth_range(dtu_run):
 
 def test_dtu_scan24_fused_points_project_inside_the_other_views_masks(dtu_run):
     from mocha_mvs.demo import mask_share
+    from mocha_mvs.evaluation.mask_quality import mask_quality
 
     _, _, ply = dtu_run
     xyz = read_ply(ply).xyz
@@ -89,6 +96,7 @@ def test_dtu_scan24_fused_points_project_inside_the_other_views_masks(dtu_run):
     cams = [read_cam(DTU / "quarter" / "cams" / f"{v:08d}_cam.txt") for v in others]
     masks = [read_mask(DTU / "quarter" / "masks" / f"{v:08d}.png") for v in others]
     share = mask_share(xyz, cams, masks)
+    quality = mask_quality(xyz, cams, masks)
     # Context for the figure: a fronto-parallel plane at the median fused depth of view 0, every pixel.
     cam0 = read_cam(DTU / "quarter" / "cams" / f"{VIEWS[0]:08d}_cam.txt")
     z = float(np.median((xyz @ cam0.cam_T_world[:3, :3].T + cam0.cam_T_world[:3, 3])[:, 2]))
@@ -97,10 +105,18 @@ def test_dtu_scan24_fused_points_project_inside_the_other_views_masks(dtu_run):
     print(f"\nDTU scan24 (quarter, views {VIEWS}, mvs-tiny-synth): {len(xyz)} fused points; "
           f"{share['points_inside_all']:.1f} % inside the masks of all {len(others)} other views that see them, "
           f"{share['projections_inside']:.1f} % of projections inside (a plane at {z:.0f} mm through view "
-          f"{VIEWS[0]}: {base['points_inside_all']:.1f} %, {base['projections_inside']:.1f} %)")
+          f"{VIEWS[0]}: {base['points_inside_all']:.1f} %, {base['projections_inside']:.1f} %); issue 27 measure: "
+          f"{quality['inside_all']:.2f} % inside all, {quality['speckle']:.2f} % speckle (outside > 10 % of the "
+          f"seeing views' masks), {quality['n_points']} points, {quality['n_unseen']} unseen")
     assert len(xyz) > 1000
     assert share["points_seen"] == len(xyz)
     assert share["points_inside_all"] >= MASK_SHARE_FLOOR
+    # The numpy measure sees and counts exactly as mask_share does.
+    assert quality["n_points"] == len(xyz)
+    assert quality["n_unseen"] == len(xyz) - share["points_seen"]
+    assert quality["inside_all"] == pytest.approx(share["points_inside_all"], abs=0.01)
+    assert quality["inside_all"] >= MASK_SHARE_FLOOR
+    assert quality["speckle"] <= SPECKLE_CEILING
 
 
 def _plane_points(cam, z: float, height: int, width: int) -> np.ndarray:
