@@ -27,6 +27,7 @@ import numpy as np
 
 from mocha_mvs.device import autocast_dtype, resolve_device
 from mocha_mvs.errors import MochaInputError
+from mocha_mvs.evaluation.mask_quality import view_counts
 from mocha_mvs.io.atomic import atomic_open
 
 if TYPE_CHECKING:
@@ -127,26 +128,7 @@ def mask_share(xyz: np.ndarray, cameras: list, masks: list[np.ndarray]) -> dict[
         hull of those views; ``projections_inside``: % of all (point, seeing view) projections inside
         the mask; ``points_seen``: how many points at least one view sees.
     """
-    import torch
-
-    from mocha_core.geometry import MIN_VISIBLE_DEPTH, project, transform_points
-
-    pts = torch.as_tensor(np.asarray(xyz, dtype=np.float64).T[None])  # 1 x 3 x N
-    n = pts.shape[-1]
-    seen = np.zeros(n, np.int64)
-    inside = np.zeros(n, np.int64)
-    for cam, mask in zip(cameras, masks, strict=True):
-        h, w = mask.shape
-        p_cam = transform_points(torch.as_tensor(cam.cam_T_world)[None], pts)
-        uv, z = project(p_cam, torch.as_tensor(cam.K)[None])
-        # Pixel centres are integers, so a pixel covers [x - 0.5, x + 0.5): round to the nearest.
-        u = torch.round(uv[0, 0]).long().numpy()
-        v = torch.round(uv[0, 1]).long().numpy()
-        vis = (z[0, 0].numpy() > MIN_VISIBLE_DEPTH) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        hit = np.zeros(n, bool)
-        hit[vis] = mask[v[vis], u[vis]]
-        seen += vis
-        inside += hit
+    seen, inside = view_counts(xyz, cameras, masks)
     any_seen = seen > 0
     return {"points_inside_all": float(100 * np.mean(inside[any_seen] == seen[any_seen])) if any_seen.any() else 0.0,
             "projections_inside": float(100 * inside.sum() / max(int(seen.sum()), 1)),

@@ -3,14 +3,14 @@
 Real scans have no dense ground truth, but DTU-layout scans ship an object mask per view. A point on
 the object projects inside the mask of every view that sees it; a stray depth estimate ("speckle":
 background, sky, floating blobs) projects outside the masks of many views. :func:`mask_quality`
-counts both, with "sees" defined exactly as :func:`mocha_mvs.demo.mask_share` defines it.
+counts both, and :func:`mocha_mvs.demo.mask_share` reports the same counts (:func:`view_counts`) its own way.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["SPECKLE_OUTSIDE_FRACTION", "mask_quality"]
+__all__ = ["SPECKLE_OUTSIDE_FRACTION", "view_counts", "mask_quality"]
 
 # Issue 27's speckle definition: a point outside the masks of more than 10 % of the views that see
 # it. A small tolerance, not zero, because DTU's hand-drawn masks are a few pixels loose or tight at
@@ -21,13 +21,53 @@ SPECKLE_OUTSIDE_FRACTION = 0.10
 MIN_VISIBLE_DEPTH = 1e-3
 
 
+def view_counts(xyz: np.ndarray, cameras: list, masks: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Per point, how many views see it and how many of those have it inside their mask.
+
+    A view *sees* a point when the point is in front of it (camera depth > ``MIN_VISIBLE_DEPTH``) and
+    its projection, rounded to the nearest pixel centre, lies inside the view's image (the mask's
+    ``H x W``).
+
+    Args:
+        xyz: ``N x 3`` points (world, the cameras' unit).
+        cameras: one :class:`~mocha_mvs.io.cams.CamFile` (``K`` at the mask's size) per view.
+        masks: one ``H x W`` bool object mask per camera.
+
+    Returns:
+        ``(seen, inside)``, two ``N`` int64 arrays, ``inside <= seen``.
+    """
+    pts = np.asarray(xyz, dtype=np.float64)
+    n = len(pts)
+    seen = np.zeros(n, np.int64)
+    inside = np.zeros(n, np.int64)
+    for cam, mask in zip(cameras, masks, strict=True):
+        mask = np.asarray(mask, dtype=bool)
+        h, w = mask.shape
+        T = np.asarray(cam.cam_T_world, dtype=np.float64)
+        p_cam = pts @ T[:3, :3].T + T[:3, 3]
+        p = p_cam @ np.asarray(cam.K, dtype=np.float64).T
+        z = p_cam[:, 2]
+        # As in mocha_core.geometry.project: clamp the divisor so points behind stay finite; they are
+        # dropped by the depth test below.
+        uv = p[:, :2] / np.maximum(p[:, 2:3], MIN_VISIBLE_DEPTH)
+        # Pixel centres are integers, so a pixel covers [x - 0.5, x + 0.5): round to the nearest
+        # (half to even).
+        u = np.rint(uv[:, 0])
+        v = np.rint(uv[:, 1])
+        vis = (z > MIN_VISIBLE_DEPTH) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        hit = np.zeros(n, bool)
+        hit[vis] = mask[v[vis].astype(np.int64), u[vis].astype(np.int64)]
+        seen += vis
+        inside += hit
+    return seen, inside
+
+
 def mask_quality(xyz: np.ndarray, cameras: list, masks: list[np.ndarray],
                  speckle_fraction: float = SPECKLE_OUTSIDE_FRACTION) -> dict[str, float]:
     """How well a fused cloud agrees with the object masks of a set of views.
 
-    A view *sees* a point when the point is in front of it (camera depth > ``MIN_VISIBLE_DEPTH``) and
-    its projection, rounded to the nearest pixel centre, lies inside the view's image (the mask's
-    ``H x W``): exactly :func:`mocha_mvs.demo.mask_share`'s definition.
+    A view *sees* a point as :func:`view_counts` says (the counts :func:`mocha_mvs.demo.mask_share`
+    reports too).
 
     Args:
         xyz: ``N x 3`` points (world, the cameras' unit).
@@ -49,27 +89,7 @@ def mask_quality(xyz: np.ndarray, cameras: list, masks: list[np.ndarray],
     if len(cameras) != len(masks):
         raise ValueError(f"{len(cameras)} cameras but {len(masks)} masks")
     n = len(pts)
-    seen = np.zeros(n, np.int64)
-    inside = np.zeros(n, np.int64)
-    for cam, mask in zip(cameras, masks, strict=True):
-        mask = np.asarray(mask, dtype=bool)
-        h, w = mask.shape
-        T = np.asarray(cam.cam_T_world, dtype=np.float64)
-        p_cam = pts @ T[:3, :3].T + T[:3, 3]
-        p = p_cam @ np.asarray(cam.K, dtype=np.float64).T
-        z = p_cam[:, 2]
-        # As in mocha_core.geometry.project: clamp the divisor so points behind stay finite; they are
-        # dropped by the depth test below.
-        uv = p[:, :2] / np.maximum(p[:, 2:3], MIN_VISIBLE_DEPTH)
-        # Pixel centres are integers, so a pixel covers [x - 0.5, x + 0.5): round to the nearest
-        # (half to even, as torch.round in mask_share).
-        u = np.rint(uv[:, 0])
-        v = np.rint(uv[:, 1])
-        vis = (z > MIN_VISIBLE_DEPTH) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        hit = np.zeros(n, bool)
-        hit[vis] = mask[v[vis].astype(np.int64), u[vis].astype(np.int64)]
-        seen += vis
-        inside += hit
+    seen, inside = view_counts(pts, cameras, masks)
     any_seen = seen > 0
     n_seen = int(any_seen.sum())
     outside = seen - inside
