@@ -104,14 +104,6 @@ def one(head: str, precision: str, threads: int, steps: int, size: tuple[int, in
             "peak_above_start_mb": peak - base}
 
 
-def _has_avx512_bf16() -> bool:
-    try:
-        with open("/proc/cpuinfo") as f:
-            return any(line.startswith("flags") and "avx512_bf16" in line.split() for line in f)
-    except OSError:
-        return False
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, default=2)
@@ -126,7 +118,9 @@ def main() -> None:
     if args.one:
         print(json.dumps(one(args.one[0], args.one[1], args.threads, args.steps, size)))
         return
-    if args.bf16_conv3d and _has_avx512_bf16():
+    from device_check import cpu_isa  # bench/ is on sys.path: the script's own folder
+
+    if args.bf16_conv3d and cpu_isa()["flags"].get("avx512_bf16", False):
         print("train_speed: --bf16-conv3d refused: this CPU has AVX512_BF16, where oneDNN's bf16 Conv3d backward "
               "is broken (../shared/repro/bf16_conv3d_grad.py)", file=sys.stderr)
         sys.exit(2)

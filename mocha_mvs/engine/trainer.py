@@ -436,8 +436,9 @@ def _train(run: _Run) -> dict:
             opt.zero_grad(set_to_none=True)
             scaler.scale(loss).backward()
             scaler.unscale_(opt)
-            # The guard (docs/TRAINING.md, "Non-finite gradients"): one norm over every gradient, after
-            # unscaling and before clipping, is non-finite exactly when some gradient is. Such a step
+            # The guard (docs/TRAINING.md, "Mixed precision and non-finite gradients"): one norm over
+            # every gradient, after unscaling and before clipping, is non-finite exactly when some
+            # gradient is. Such a step
             # is skipped as the GradScaler skips one: no optimizer step, so the weights and AdamW's
             # moments stay as they were, and the BatchNorm statistics are put back. clip_grad_norm_ is
             # this same norm and clip (torch >= 2.6), so a run with finite gradients is bit for bit what
@@ -448,7 +449,7 @@ def _train(run: _Run) -> dict:
             finite = bool(torch.isfinite(grad_norm)) and math.isfinite(mean_loss)
             if finite:
                 torch.nn.utils.clip_grads_with_norm_(params, cfg.optim.clip_grad, grad_norm)
-                scaler.step(opt)  # the GradScaler's own skip (an inf it found) stays possible
+                scaler.step(opt)
                 consecutive_skips = 0
             else:
                 with torch.no_grad():
