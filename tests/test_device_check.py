@@ -1,13 +1,13 @@
 """Issue 18: ``bench/device_check.py --device cpu --tiny``, the CPU twin of the GPU device check, so that
-it cannot rot: every section passes with its figures in the JSON report, with plyfile, open3d and
-trimesh unimportable (the GPU machine has none of them), and bad arguments fail with one line. Issue
-items 3 and 4: deadlines that stop a section and let the run go on, the report rewritten after every
-section, the machine's ISA flags, and the full-size timing plan (checked here without running it)."""
+it cannot rot: every section passes with its figures in the JSON report, with plyfile, open3d,
+trimesh and pycolmap unimportable (tests/gpu_machine.py; the GPU machine has none of them), and bad
+arguments fail with one line. Issue items 3 and 4: deadlines that stop a section and let the run go
+on, the report rewritten after every section, the machine's ISA flags, and the full-size timing plan
+(checked here without running it)."""
 
 from __future__ import annotations
 
 import json
-import os
 import signal
 import statistics
 import subprocess
@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from gpu_machine import environment
 
 from mocha_mvs.testing.fixtures import STEREO_TOLERANCES
 
@@ -39,11 +40,8 @@ def synth(dc, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def env(tmp_path_factory):
-    blocked = tmp_path_factory.mktemp("blocked")
-    for name in ("plyfile", "open3d", "trimesh"):
-        (blocked / f"{name}.py").write_text("raise ImportError('not installed on the GPU machine')\n")
-    path = [str(blocked), str(REPO)] + ([os.environ["PYTHONPATH"]] if os.environ.get("PYTHONPATH") else [])
-    return {**os.environ, "PYTHONPATH": os.pathsep.join(path)}
+    """The GPU machine's missing packages (plyfile, open3d, trimesh, pycolmap) made unimportable."""
+    return environment(tmp_path_factory.mktemp("blocked"))
 
 
 def _check(env, out: Path, synth: Path, *args: str) -> subprocess.CompletedProcess:
